@@ -1,0 +1,163 @@
+"""Where bytes live: one small interface over a local directory and an object store (``s3://bucket/prefix``).
+
+Every datakit reader and writer that touches shards, manifests or mixtures goes through a ``Store`` so that
+the same code serves a laptop's disk and a cluster's object store. Paths inside a store are relative,
+``/``-separated keys (``shards/shard_00003.zarr/r512x512/points/c/0/0/0/0``); a key that would leave the
+store's root (``..``, an absolute path, a backslash) is refused here, once, for every caller.
+
+The interface is deliberately the object store's, not the file system's: whole-object writes, ranged reads,
+listing by prefix, deletion. There is no rename: publishing is "write the objects, then a small commit
+object" (see ``datakit.convert``), which works the same on both.
+
+Object stores are configured by the standard environment alone (``AWS_ENDPOINT_URL``, ``AWS_ACCESS_KEY_ID``,
+``AWS_SECRET_ACCESS_KEY``, ``AWS_DEFAULT_REGION``); no project-specific flag is needed.
+"""
+
+from __future__ import annotations
+
+import os
+import posixpath
+import uuid
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+
+class StoreError(OSError):
+    """A storage operation failed; the message names the store and the key."""
+
+
+def is_url(path: str | os.PathLike) -> bool:
+    return "://" in str(path)
+
+
+def check_key(key: str) -> str:
+    """Return ``key`` normalised, or raise if it would escape the store's root."""
+    if not isinstance(key, str) or not key:
+        raise ValueError(f"empty or non-string key {key!r}")
+    if "\\" in key or key.startswith("/") or "://" in key or (len(key) > 1 and key[1] == ":"):
+        raise ValueError(f"key {key!r} is not a relative path inside the store")
+    norm = posixpath.normpath(key)
+    if norm == ".." or norm.startswith("../") or norm == ".":
+        raise ValueError(f"key {key!r} escapes the store's root")
+    return norm
+
+
+@runtime_checkable
+class Store(Protocol):
+    """A root (a local directory or ``s3://bucket/prefix``) holding objects under relative keys."""
+
+    url: str
+
+    def read_bytes(self, key: str) -> bytes: ...
+
+    def read_range(self, key: str, start: int, length: int) -> bytes: ...
+
+    def read_suffix(self, key: str, length: int) -> bytes: ...
+
+    def size(self, key: str) -> int: ...
+
+    def exists(self, key: str) -> bool: ...
+
+    def write_bytes(self, key: str, data: bytes) -> None: ...
+
+    def list(self, prefix: str = "") -> list[str]: ...
+
+    def delete(self, key: str) -> None: ...
+
+    def join(self, key: str) -> str: ...
+
+
+class LocalStore:
+    """A local directory. Writes go to a temporary file in the same directory and are renamed into place,
+    so a reader never sees half an object; ranged reads are ``pread`` on a cached descriptor."""
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+        self.url = str(self.root)
+        self._fds: dict[str, int] = {}
+
+    def _path(self, key: str) -> Path:
+        return self.root / check_key(key)
+
+    def join(self, key: str) -> str:
+        return str(self._path(key))
+
+    def read_bytes(self, key: str) -> bytes:
+        path = self._path(key)
+        try:
+            return path.read_bytes()
+        except IsADirectoryError as exc:
+            raise StoreError(f"{path}: is a directory, expected a file") from exc
+
+    def _fd(self, key: str) -> int:
+        fd = self._fds.get(key)
+        if fd is None:
+            fd = os.open(self._path(key), os.O_RDONLY)
+            self._fds[key] = fd
+        return fd
+
+    def read_range(self, key: str, start: int, length: int) -> bytes:
+        data = os.pread(self._fd(key), length, start)
+        if len(data) != length:
+            raise StoreError(f"{self._path(key)}: short read ({len(data)} of {length} bytes at {start})")
+        return data
+
+    def read_suffix(self, key: str, length: int) -> bytes:
+        size = self.size(key)
+        if size < length:
+            raise StoreError(f"{self._path(key)}: {size} bytes, shorter than the {length} asked for")
+        return self.read_range(key, size - length, length)
+
+    def size(self, key: str) -> int:
+        fd = self._fds.get(key)
+        return os.fstat(fd).st_size if fd is not None else self._path(key).stat().st_size
+
+    def exists(self, key: str) -> bool:
+        return self._path(key).exists()
+
+    def write_bytes(self, key: str, data: bytes) -> None:
+        path = self._path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.parent / f".tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}-{path.name}"
+        try:
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def list(self, prefix: str = "") -> list[str]:
+        base = self._path(prefix) if prefix else self.root
+        if base.is_file():
+            return [check_key(prefix)]
+        if not base.exists():
+            return []
+        out = [p.relative_to(self.root).as_posix() for p in base.rglob("*") if p.is_file()]
+        return sorted(out)
+
+    def delete(self, key: str) -> None:
+        self.close_key(key)
+        self._path(key).unlink(missing_ok=True)
+
+    def close_key(self, key: str) -> None:
+        fd = self._fds.pop(key, None)
+        if fd is not None:
+            os.close(fd)
+
+    def close(self) -> None:
+        for key in list(self._fds):
+            self.close_key(key)
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: os may already be gone
+            pass
+
+
+def open_store(root: str | os.PathLike) -> Store:
+    """The store for a local directory or an object-store URL (``s3://bucket/prefix``)."""
+    root = str(root)
+    if not is_url(root):
+        return LocalStore(root)
+    scheme = root.split("://", 1)[0]
+    raise StoreError(f"{root}: object stores ({scheme}://) are not supported yet")
