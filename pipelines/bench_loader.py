@@ -11,7 +11,7 @@ OmniWorld-Game / Synscapes) it times, in this one process (= one DataLoader work
   direct shard reader replaces, and optionally (``--loader-workers N``) the full pipeline through a
   ``DataLoader`` with N worker processes (reported per process, IPC included).
 
-Then the CPU cores per GPU that PointDiT-B needs at 40 % of an H100 (``../shared/model.md`` section 4: about
+Then the CPU cores per GPU that PointDiT-B needs at 40 % of an H100 (``docs/model.md`` section 4: about
 1,700 samples/s at 256 and 360 at 512) = target / (full-augmentation samples/s per process). Every timing is
 the best of ``--repeats`` passes over the same rows after a warm-up pass (shards open, files in the page
 cache), so it measures CPU cost, not disk or network.
@@ -32,7 +32,7 @@ from pathlib import Path
 from datakit.shards import ShardReader
 from datakit.stream import PointMapStream, ShardCache
 
-# PointDiT-B training samples/s per H100 at 40 % MFU (../shared/model.md, section 4)
+# PointDiT-B training samples/s per H100 at 40 % MFU (docs/model.md, section 4)
 TARGETS = {256: 1700.0, 512: 360.0}
 
 

@@ -20,8 +20,10 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from pipelines.real_data import real_data_path
+
 ROOT = Path(__file__).resolve().parent.parent
-SHARED_IMAGES = ROOT.parent / "shared" / "data" / "images"
+SHARED_IMAGES = real_data_path("images")  # optional photographs (POINTDIT_REAL_DATA)
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 B / L / H are the JiT-B/16, JiT-L/16 and JiT-H/16 trunks (depth, width, heads, SwiGLU size from JiT's
 ``model_jit.py``) paired with the frozen DINOv3 ViT-B/16, ViT-L/16 and ViT-H+/16 encoders; with those pairs
-the parameter counts reproduce the paper's 223M / 771M / 1,807M (docs: ../shared/model.md section 3).
+the parameter counts reproduce the paper's 223M / 771M / 1,807M (docs/model.md section 3).
 
 Every choice the paper leaves open is a field here, with the default we settled on (model.md section 5):
 

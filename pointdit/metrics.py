@@ -1,6 +1,6 @@
 """Evaluation metrics: MoGe's affine-invariant alignment and metrics, Depth Pro's scale-invariant boundary F1.
 
-The protocol is written down in ``../shared/metrics.md`` (sections 1 and 2); this module is its code form.
+The protocol is written down in ``docs/metrics.md`` (sections 1 and 2); this module is its code form.
 
 * Alignment is solved on MoGe's 64x64 masked-nearest subsample of the valid pixels (``masked_nearest_resize_index``)
   with MoGe's exhaustive "anchor" search: for every sample k the shift is forced to map prediction k onto ground

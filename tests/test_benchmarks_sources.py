@@ -11,6 +11,7 @@ import pytest
 
 from datakit.geometry import intrinsics_matrix
 from datakit.sources import get_source
+from pipelines.real_data import missing_reason, real_data_path
 from datakit.sources._benchmarks import (
     BF1_BENCHMARKS,
     bench_meta,
@@ -22,7 +23,7 @@ from datakit.sources._benchmarks import (
 )
 
 BENCHMARKS = ("nyuv2", "kitti", "diode", "eth3d", "hammer", "ibims1", "booster")
-SHARED_SPLITS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "splits"
+SHARED_SPLITS = real_data_path("splits")
 SHARED = {
     "nyuv2": "nyu_depth/labeled/filename_list_test.txt",
     "kitti": "kitti_depth/eigen_test_files_with_gt.txt",
@@ -58,7 +59,7 @@ def test_bf1_flags():
 def test_packaged_split_is_the_shared_copy(name):
     shared = SHARED_SPLITS / SHARED[name]
     if not shared.is_file():
-        pytest.skip("shared data not beside the checkout")
+        pytest.skip(missing_reason(shared))
     assert packaged_split(name).read_bytes() == shared.read_bytes()
 
 

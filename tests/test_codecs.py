@@ -22,12 +22,12 @@ import scipy.io
 
 from datakit import codecs as C
 from datakit.codecs import CodecError
+from pipelines.real_data import missing_reason, real_data_path
 
 H, W = 6, 10
 RNG = np.random.default_rng(0)
-HYPERSIM_DEPTH = (
-    Path(__file__).resolve().parents[1]
-    / "../shared/data/hypersim/ai_037_002/images/scene_cam_00_geometry_hdf5/frame.0000.depth_meters.hdf5"
+HYPERSIM_DEPTH = real_data_path(
+    "hypersim/ai_037_002/images/scene_cam_00_geometry_hdf5/frame.0000.depth_meters.hdf5"
 )
 
 
@@ -371,7 +371,7 @@ def test_hdf5_missing_key(tmp_path: Path) -> None:
     assert_names_file(e, p)
 
 
-@pytest.mark.skipif(not HYPERSIM_DEPTH.is_file(), reason="shared Hypersim frame not present")
+@pytest.mark.skipif(not HYPERSIM_DEPTH.is_file(), reason=missing_reason(HYPERSIM_DEPTH))
 def test_hdf5_real_hypersim_frame() -> None:
     d = C.read_hdf5(HYPERSIM_DEPTH)
     assert d.dtype == np.float32 and d.shape == (768, 1024)

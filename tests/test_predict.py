@@ -11,13 +11,12 @@ import numpy as np
 import pytest
 import torch
 
+from pipelines.real_data import missing_reason, real_data_path
 from pointdit import predict as pr
 from pointdit.predict import PredictConfig, letterbox, read_ply, recover_camera, run_predict, unletterbox
 from tests.test_evaluate import make_checkpoint, one_torch_thread  # noqa: F401 (autouse fixture)
 
-PHOTOS = (
-    Path(__file__).resolve().parents[2] / "shared" / "data" / "images"
-)  # shared/ lies beside the checkout
+PHOTOS = real_data_path("images")
 SHAPES = [(24, 40), (40, 24), (37, 53), (64, 64), (7, 200), (200, 9), (130, 90), (1, 1), (3, 500)]
 
 
@@ -277,7 +276,7 @@ def test_exif_orientation_and_grey_images(tmp_path):
     assert pr.read_image(tmp_path / "deep.png").dtype == np.uint8
 
 
-@pytest.mark.skipif(not PHOTOS.is_dir(), reason="shared photographs not available")
+@pytest.mark.skipif(not PHOTOS.is_dir(), reason=missing_reason(PHOTOS))
 def test_real_photographs(tmp_path, ckpt):
     photos = sorted(PHOTOS.glob("*.jpg"))[:2]
     plys = run_predict(

@@ -16,6 +16,7 @@ from datakit.geometry import camera_rays, intrinsics_matrix, points_from_rays, r
 from datakit.manifest import read_failures
 from datakit.sources import get_source
 from datakit.sources.hypersim import HypersimOptions, read_camera_table
+from pipelines.real_data import missing_reason, real_data_path
 from tests.fixtures.hypersim import (
     CAMERAS,
     NAN_PIXEL,
@@ -28,9 +29,9 @@ from tests.fixtures.hypersim import (
     write_split_csv,
 )
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "hypersim"
+REAL = real_data_path("hypersim")
 REAL_CSV = REAL / "metadata_camera_parameters.csv"
-needs_real = pytest.mark.skipif(not REAL_CSV.is_file(), reason=f"real Hypersim files not found at {REAL}")
+needs_real = pytest.mark.skipif(not REAL_CSV.is_file(), reason=missing_reason(REAL_CSV))
 
 # float16 depth: round-to-nearest error <= 2^-11 of the value (half an ulp), carried along the unit ray; + float32.
 REL_TOL = 2.0**-11

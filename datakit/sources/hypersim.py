@@ -49,7 +49,7 @@ Per frame only depth and colour are required; ``render_entity_id`` is optional.
 
 Sources: apple/ml-hypersim README, contrib/mikeroberts3000 (csv, ray-casting notebook),
 code/python/tools/generate_hdf5_from_vrimg.py, scene_generate_images_tonemap.py, issues #7, #9, #22, #45, #63;
-../shared/datasets.md section 2.
+docs/datasets.md section 2.
 """
 
 from __future__ import annotations

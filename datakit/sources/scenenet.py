@@ -34,7 +34,7 @@ The protobuf is read with a small wire-format decoder of just the fields used he
 its field numbers are those of the official ``scenenet.proto``.
 
 Sources: jmccormac/pySceneNetRGBD (README.md, calculate_optical_flow.py, camera_pose_and_intrinsics_example.py,
-read_protobuf.py, scenenet.proto), issues #17, #29; ../shared/datasets.md section 1.
+read_protobuf.py, scenenet.proto), issues #17, #29; docs/datasets.md section 1.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ from datakit.geometry import (
 )
 from datakit.schema import Sample
 from datakit.sources import register
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import NON_NEGATIVE, POSITIVE, Check, Discovery, SampleRef, Source
 
 SPLITS = ("train", "val")
 INSTANCE_TYPE_BACKGROUND = 1  # scenenet.proto: Instance.InstanceType.BACKGROUND
@@ -79,6 +79,13 @@ class SceneNetOptions:
     protobuf: tuple[str, ...] = ()  # protobuf files (relative to --src or absolute); empty = every *.pb under --src and its split roots
     split: str = ""  # split name (train / val) when --src is below the split root or the path does not tell; picks the matching protobuf
     require_instance: bool = True  # a missing instance/<n>.png is an error (False: BACKGROUND cannot be found, only depth 0 is invalid)
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "depth_scale": POSITIVE,
+        "fov_x_deg": Check(gt=0, lt=180),
+        "fov_y_deg": Check(gt=0, lt=180),
+        "invalid_depth": Check(ge=0, le=65535),
+        "background_instance_ids": NON_NEGATIVE,
+    }
 # fmt: on
 
 

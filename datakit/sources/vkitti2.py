@@ -22,7 +22,7 @@ class-sky are beyond the far clip, hence invalid (not sky). Depth 0 is invalid. 
 Options: every fact above that is only inferred is an option (``pixel_convention``); the 80 m cap some
 depth-estimation repos apply is an evaluation choice and is not applied (``max_depth_m`` = None).
 Sources: google-research/google-research ``factors_of_influence/fids/vkitti2.py``; DepthAnything/Depth-Anything-V2,
-prs-eth/Marigold, CUT3R/CUT3R loaders (see ../shared/datasets.md sec. 3).
+prs-eth/Marigold, CUT3R/CUT3R loaders (see docs/datasets.md section 3).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from datakit.geometry import PixelConvention
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import check_hw, corner_k, list_files, natural_key, points_from_depth, rel
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
 
 TOP = "vkitti_2.0.3_"
 MODALITY_TAR = {"rgb": "rgb", "depth": "depth", "classSegmentation": "classSegmentation", "textgt": "textgt"}
@@ -57,6 +57,12 @@ class VKitti2Options:
     max_depth_m: float | None = None  # optional cap: depth beyond it -> invalid (not sky); None = no cap (80 m in some eval code)
     cameras: tuple[str, ...] = ()  # restrict to these camera folders (e.g. Camera_0); empty = all (Camera_0 left, Camera_1 right)
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "depth_scale": POSITIVE,
+        "far_value": Check(ge=1, le=65535),
+        "sky_rgb": Check(ge=0, le=255, lengths=(3,)),
+        "max_depth_m": POSITIVE_OR_INF,
+    }
 
 
 @functools.lru_cache(maxsize=64)
