@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from datakit.geometry import intrinsics_matrix
 from datakit.sources import get_source
-from pipelines.real_data import missing_reason, real_data_path
 from datakit.sources._benchmarks import (
     BF1_BENCHMARKS,
     bench_meta,
@@ -21,6 +19,7 @@ from datakit.sources._benchmarks import (
     read_split,
     resolve_split,
 )
+from pipelines.real_data import missing_reason, real_data_path
 
 BENCHMARKS = ("nyuv2", "kitti", "diode", "eth3d", "hammer", "ibims1", "booster")
 SHARED_SPLITS = real_data_path("splits")
