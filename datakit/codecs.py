@@ -49,6 +49,7 @@ __all__ = [
     "read_png_rgb",
     "read_png_u8",
     "read_png_u16",
+    "require_file",
     "write_exr",
     "write_hdf5",
     "write_json",
@@ -87,15 +88,34 @@ def _read_bytes(path: PathLike) -> bytes:
     p = Path(path)
     try:
         data = p.read_bytes()
-    except FileNotFoundError:
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        require_file(path)  # raises with the precise cause
         raise CodecError(path, "file not found") from None
-    except IsADirectoryError:
-        raise CodecError(path, "is a directory, expected a file") from None
     except OSError as e:
         raise CodecError(path, f"cannot read file ({e.strerror or e})") from e
     if not data:
         raise CodecError(path, "file is empty")
     return data
+
+
+def require_file(path: PathLike) -> Path:
+    """``path`` as a Path when it is a readable regular file; otherwise a :class:`CodecError` with the real
+    cause (missing, a directory, a dangling link, a device or pipe), not a blanket "file not found"."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    if p.is_dir():
+        raise CodecError(path, "is a directory, expected a file")
+    if p.is_symlink():
+        raise CodecError(path, f"dangling symbolic link (points to {os.readlink(p)!r}, which does not exist)")
+    if p.exists():
+        raise CodecError(path, "not a regular file (a device, pipe or socket)")
+    parent = p.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise CodecError(path, f"file not found: {parent} is a file, not a directory")
+    raise CodecError(path, "file not found")
 
 
 def _ensure_parent(path: PathLike) -> Path:
@@ -328,9 +348,7 @@ def write_png_float32_rgba(path: PathLike, arr: np.ndarray, channel_order: str =
 
 
 def _open_exr(path: PathLike, header_only: bool = False) -> Any:
-    p = Path(path)
-    if not p.is_file():
-        raise CodecError(path, "file not found")
+    p = require_file(path)
     try:
         # separate_channels=True: one 2-D array per channel name. The default packs R,G,B(,A) into one "RGB"/"RGBA"
         # entry, which would make channel look-ups depend on which other channels happen to exist.
@@ -428,9 +446,7 @@ def write_exr(path: PathLike, channels: Mapping[str, np.ndarray], half: bool = F
 
 def read_hdf5(path: PathLike, key: str = "dataset") -> np.ndarray:
     """Dataset ``key`` of an HDF5 file; float16 (Hypersim ``depth_meters``/``color``) comes back float32."""
-    p = Path(path)
-    if not p.is_file():
-        raise CodecError(path, "file not found")
+    p = require_file(path)
     try:
         with h5py.File(p, "r") as f:
             if key not in f:
@@ -463,10 +479,14 @@ def write_hdf5(
 
 
 def read_npy(path: PathLike, mmap: bool = False) -> np.ndarray:
-    """``.npy`` array (TartanAir v1 depth); pickled object arrays and ``.npz`` archives are refused."""
-    p = Path(path)
-    if not p.is_file():
-        raise CodecError(path, "file not found")
+    """``.npy`` array (TartanAir v1 depth); pickled object arrays and ``.npz`` archives are refused.
+
+    The payload must be exactly what the header promises: ``np.load`` ignores bytes after the array, so a file
+    with extra (appended or mis-concatenated) data would otherwise load silently, and a short one fails with a
+    reshape message that does not say "truncated".
+    """
+    p = require_file(path)
+    _check_npy_size(p, path)
     try:
         arr = np.load(p, allow_pickle=False, mmap_mode="r" if mmap else None)
     except Exception as e:
@@ -476,6 +496,38 @@ def read_npy(path: PathLike, mmap: bool = False) -> np.ndarray:
             arr.close()
         raise CodecError(path, f"expected a single .npy array, got {type(arr).__name__} (an .npz archive?)")
     return arr
+
+
+def _check_npy_size(p: Path, path: PathLike) -> None:
+    """Header-declared payload size == bytes after the header (for non-object dtypes)."""
+    try:
+        with p.open("rb") as fh:
+            if fh.read(6) != b"\x93NUMPY":
+                return  # not an .npy (an .npz zip, garbage): np.load gives the precise error
+            fh.seek(0)
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+            else:  # 2.0 and 3.0 share the 4-byte header length
+                shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            header_end = fh.tell()
+    except Exception as e:  # noqa: BLE001 - any header problem is reported as one
+        raise CodecError(path, f"cannot read .npy header (truncated or corrupt): {e}") from e
+    if dtype.hasobject:
+        return  # refused by np.load(allow_pickle=False) with its own message
+    expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    actual = p.stat().st_size - header_end
+    if actual < expected:
+        raise CodecError(
+            path,
+            f"truncated .npy: header promises {dtype} {list(shape)} = {expected} bytes, file has {actual}",
+        )
+    if actual > expected:
+        raise CodecError(
+            path,
+            f".npy has {actual - expected} bytes after its {dtype} {list(shape)} array "
+            f"({expected} bytes): appended or corrupt data",
+        )
 
 
 def write_npy(path: PathLike, arr: np.ndarray) -> None:
@@ -532,9 +584,7 @@ def read_mat(path: PathLike, key: str | None = None) -> np.ndarray | dict[str, n
     and a v5 file holding the same MATLAB variable give the same (rows, cols) array. Arrays are at least 2-D
     (MATLAB's own shape; scipy's ``squeeze_me`` is not used, for the same reason).
     """
-    p = Path(path)
-    if not p.is_file():
-        raise CodecError(path, "file not found")
+    p = require_file(path)
     try:
         with p.open("rb") as fh:
             head = fh.read(_MAT_HEADER_LEN)

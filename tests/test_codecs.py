@@ -593,6 +593,16 @@ def test_reader_good_then_truncated_garbage_missing(tmp_path: Path, kind: str) -
     with pytest.raises(CodecError, match="not found") as e:
         reader(missing)
     assert_names_file(e, missing)
+    # a directory where the file should be is reported as that, not as "file not found"
+    folder = tmp_path / f"folder_{kind}{ext}"
+    folder.mkdir()
+    with pytest.raises(CodecError, match="is a directory, expected a file") as e:
+        reader(folder)
+    assert_names_file(e, folder)
+    dangling = tmp_path / f"link_{kind}{ext}"
+    dangling.symlink_to(tmp_path / "nowhere")
+    with pytest.raises(CodecError, match="dangling symbolic link") as e:
+        reader(dangling)
 
 
 def test_writers_validate_input(tmp_path: Path) -> None:
@@ -604,3 +614,104 @@ def test_writers_validate_input(tmp_path: Path) -> None:
         C.write_png_float32_rgba(tmp_path / "x.png", np.zeros((2, 2), np.int32))
     with pytest.raises(CodecError, match="dtype"):
         C.write_mat_v73(tmp_path / "x.mat", {"s": np.array(["a"])})
+
+
+# ------------------------------------------------------------------------------------------ .npy payload size
+
+
+def test_npy_payload_must_match_header(tmp_path: Path) -> None:
+    d = RNG.uniform(1.0, 5.0, (H, W)).astype(np.float32)
+    p = tmp_path / "d.npy"
+    C.write_npy(p, d)
+    data = p.read_bytes()
+    appended = tmp_path / "appended.npy"
+    appended.write_bytes(data + bytes(range(32)))  # np.load alone reads this without complaint
+    np.testing.assert_array_equal(np.load(appended), d)
+    with pytest.raises(CodecError, match="32 bytes after its float32 \\[6, 10\\] array") as e:
+        C.read_npy(appended)
+    assert_names_file(e, appended)
+    with pytest.raises(CodecError, match="32 bytes after"):
+        C.read_npy(appended, mmap=True)
+    short = tmp_path / "short.npy"
+    short.write_bytes(data[:-32])
+    with pytest.raises(
+        CodecError, match="truncated .npy: header promises float32 \\[6, 10\\] = 240 bytes, file has 208"
+    ):
+        C.read_npy(short)
+    C.write_npy(tmp_path / "v2.npy", d)  # exact size still reads
+    np.testing.assert_array_equal(C.read_npy(tmp_path / "v2.npy"), d)
+
+
+def test_require_file_names_the_real_cause(tmp_path: Path) -> None:
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(CodecError, match="a_file is a file, not a directory"):
+        C.require_file(tmp_path / "a_file" / "depth.npy")
+    with pytest.raises(CodecError, match="file not found$"):
+        C.require_file(tmp_path / "no" / "such.npy")
+    assert C.require_file(tmp_path / "a_file") == tmp_path / "a_file"
+
+
+# ------------------------------------------------------------------------------------------ ArraySpec
+
+
+def test_array_spec_dtype_rank_and_values(tmp_path: Path) -> None:
+    from datakit.arrayspec import ArraySpec
+
+    spec = ArraySpec(
+        "depth",
+        kinds="f",
+        ndim=(2,),
+        finite_range=(1e-3, 1e5),
+        nan_ok=True,
+        posinf_ok=True,
+        doc="float metres",
+    )
+    good = np.array([[0.0, 1.5, np.nan], [np.inf, 1e-3, 1e5]], np.float32)
+    assert spec.check("f.npy", good) is good
+    cases = {
+        "dtype uint16 is not float": np.nan_to_num(good, posinf=0).astype(np.uint16),
+        "has 3 dimensions": good[..., None],
+        "values are -inf": np.where(np.isposinf(good), -np.inf, good),
+        "1 of 6 values lie outside the plausible 0.001..100000 or 0": np.where(good == 1.5, 2e5, good),
+        "lie outside.*e.g. -1.5": np.where(good == 1.5, -1.5, good),
+        "lie outside.*e.g. 1e-05": np.where(good == 1.5, 1e-5, good),
+        "empty array": np.zeros((0, 3), np.float32),
+    }
+    for message, arr in cases.items():
+        with pytest.raises(CodecError, match=message) as e:
+            spec.check(tmp_path / "d.npy", arr)
+        assert str(tmp_path / "d.npy") in str(e.value) and "float metres" in str(e.value)
+    with pytest.raises(CodecError, match="NaN"):
+        ArraySpec("depth").check("x", good)
+    ints = ArraySpec("depth", kinds="u", itemsizes=(2,), finite_range=(0, 20000))
+    ints.check("x", np.array([[0, 20000]], np.uint16))
+    with pytest.raises(CodecError, match="not unsigned integer of 16 bits"):
+        ints.check("x", np.array([[0, 1]], np.uint8))
+    with pytest.raises(CodecError, match="outside"):
+        ints.check("x", np.array([[0, 30000]], np.uint16))
+    rgb = ArraySpec("image", kinds="u", ndim=(3,), channels=(3,))
+    with pytest.raises(CodecError, match="4 channels"):
+        rgb.check("x", np.zeros((2, 2, 4), np.uint8))
+
+
+def test_array_spec_catches_overwritten_bytes(tmp_path: Path) -> None:
+    """32 overwritten data bytes in a float32 depth .npy keep its size and header: only the values can tell."""
+    from datakit.arrayspec import ArraySpec
+
+    spec = ArraySpec("depth", finite_range=(1e-3, 1e7), nan_ok=True, posinf_ok=True)
+    d = RNG.uniform(0.5, 80.0, (24, 40)).astype(np.float32)
+    p = tmp_path / "d.npy"
+    caught = 0
+    for trial in range(50):
+        C.write_npy(p, d)
+        data = bytearray(p.read_bytes())
+        at = len(data) - 4 * 200 - 32 * (trial % 7)
+        data[at : at + 32] = np.random.default_rng(trial).integers(0, 256, 32, dtype=np.uint8).tobytes()
+        p.write_bytes(bytes(data))
+        arr = C.read_npy(p)  # structurally valid: the reader cannot know
+        try:
+            spec.check(p, arr)
+        except CodecError as e:
+            assert str(p) in str(e)
+            caught += 1
+    assert caught == 50
