@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from datakit.codecs import read_png_u8
+from datakit.codecs import CodecError, read_png_float32_rgba, read_png_u8
 from datakit.convert import ConvertConfig, convert
 from datakit.manifest import read_failures
 from datakit.sources.tartanground import TartanGroundOptions, TartanGroundSource
@@ -69,11 +70,15 @@ def test_byte_order_and_pixel_convention_discriminate(tmp_path):
     ref = _source(tmp_path).discover().refs[0]
     exp = expected[ref.id]
     assert _max_err(_source(tmp_path).load(ref), exp) <= TOL_M
-    wrong_order = _source(tmp_path, depth_channel_order="rgba").load(ref)  # PIL-style R,G,B,A as bytes 0..3
-    both = exp.valid & wrong_order.valid
-    err = np.abs(wrong_order.points.astype(np.float64) - exp.points).max(axis=-1)
-    mismatch = (wrong_order.valid != exp.valid) | (both & (err > 100 * TOL_M))
-    assert mismatch[exp.valid].all()  # every valid pixel decodes wrong (or not at all)
+    # PIL-style R,G,B,A as bytes 0..3: every valid pixel decodes to another float, and some to implausible ones,
+    # which the depth contract (DEPTH_SPEC) refuses naming the file
+    depth_path = tmp_path / ref.file("depth")
+    wrong = read_png_float32_rgba(depth_path, channel_order="rgba")
+    with np.errstate(invalid="ignore"):
+        assert (~np.isclose(wrong, exp.points[..., 2], rtol=1e-3))[exp.valid].all()
+    with pytest.raises(CodecError, match="outside the plausible 0.001..1e\\+07") as e:
+        _source(tmp_path, depth_channel_order="rgba").load(ref)
+    assert str(depth_path) in str(e.value)
     assert _max_err(_source(tmp_path, pixel_convention="int-centre").load(ref), exp) > 100 * TOL_M
 
 

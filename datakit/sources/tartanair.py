@@ -9,12 +9,23 @@ extracted with different nesting spread one trajectory over several folders: eac
 wherever it is, and one present twice is read from the first copy (the other is listed as excluded).
 
 Encoding: ``.npy`` H x W in **metres**, **planar z** (CORROBORATED: the official disparity = 80 / depth only holds
-for z; issue tartanair_tools#67 "DepthPlanar"). The doc calls it "16-bit"; every loader loads it as float: cast to
-float32 (dtype UNVERIFIED, any float dtype accepted).
+for z; issue tartanair_tools#67 "DepthPlanar"). The doc calls it "16-bit"; every loader loads it as float: any float
+dtype is accepted (float16 would be the doc's "16-bit"), an **integer** array is refused -- read as metres, a uint16
+file (millimetres, a disparity, a wrong folder) turns 99.8% of a frame into sky. Each decoded array is checked
+against ``DEPTH_SPEC`` (float, H x W or H x W x 1, finite values 0 or 1 mm .. 10^7 m, +inf and NaN allowed because
+the converter gives them a meaning); a frame that fails goes to failures naming the file and the values found.
 
-Intrinsics (FIRM): fixed fx = fy = 320, cx = 320, cy = 240 for 640x480 (FoV 90 deg), both cameras. Pixel convention
-not stated for v1; TartanAir v2 official code uses these numbers in the **corner** convention: default corner
-(UNVERIFIED, 0.5 px).
+Intrinsics (FIRM): fixed fx = fy = 320, cx = 320, cy = 240 for 640x480 (FoV 90 deg), both cameras. Pixel convention,
+the evidence both ways (0.5 px either way):
+- int-centre (pixel (c, r) has its centre at (c, r)): the dataset's own ground-truth optical flow was computed by
+  its authors' generator (huyaoyu/ImageFlow, linked from ``data_type.md``), which back-projects the pixel grid
+  ``u = 0 .. W-1`` with ``(u - cx) / f`` and cx = 320 -- the intrinsics used as int-centre numbers;
+- corner (centre at (c + 0.5, r + 0.5)): AirSim / Unreal render a symmetric frustum, whose axis is the image
+  centre W/2 = 320 in corner coordinates; TartanAir v2's official code (tartanairpy) builds K as 320 - 0.5 on an
+  integer grid, i.e. corner.
+Default **int-centre** (changed from corner in version 2): the v1 dataset's own code decides how its published
+K is used, and the v1 flow labels agree with points built that way; v2's code is about v2 data
+(``pixel_convention=corner`` reproduces the renderer-symmetry reading).
 
 Sky: no semantic sky id (``seg`` ids are per-mesh and environment specific), so sky is a depth threshold (option
 ``sky_depth_m``, default 1000 m as CUT3R; the doc's example sky value is 10000): depth >= threshold (or +inf) is sky.
@@ -33,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_npy, read_png_rgb
 from datakit.geometry import PixelConvention
 from datakit.schema import Sample
@@ -48,9 +60,28 @@ from datakit.sources._common_ii import (
     rel,
     walk_dirs,
 )
-from datakit.sources.base import Discovery, Excluded, SampleRef, Source
+from datakit.sources.base import (
+    FINITE,
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_OR_INF,
+    Discovery,
+    Excluded,
+    SampleRef,
+    Source,
+)
 
 TRAJ = re.compile(r"^P\d{3,}$")
+DEPTH_SPEC = ArraySpec(
+    "TartanAir depth",
+    kinds="f",
+    ndim=(2, 3),
+    channels=(1,),
+    finite_range=(1e-3, 1e7),
+    nan_ok=True,
+    posinf_ok=True,
+    doc="float metres, planar z, sky a large value such as 10000",
+)
 DIFFICULTIES = {"easy": "Easy", "hard": "Hard"}
 
 
@@ -62,12 +93,21 @@ class TartanAirOptions:
     fy: float = 320.0  # idem (FIRM)
     cx: float = 320.0  # principal point x (FIRM value), in pixel_convention
     cy: float = 240.0  # principal point y (FIRM value), in pixel_convention
-    pixel_convention: PixelConvention = "corner"  # of cx, cy: UNVERIFIED for v1 (TartanAir v2 official code uses corner)
+    pixel_convention: PixelConvention = "int-centre"  # of cx, cy: v1's own flow generator (ImageFlow) indexes pixels from 0 with cx = 320; corner = renderer symmetry / v2 code
     sky_depth_m: float | None = 1000.0  # depth >= this (or +inf) = sky (CUT3R 1000 m; doc example 10000); None = no sky (+inf invalid, finite far values kept)
     max_depth_m: float | None = None  # optional cap below the sky threshold: beyond it -> invalid; None = no cap
     cameras: tuple[str, ...] = ("left", "right")  # stereo cameras to convert, each its own sample
     max_search_depth: int = 6  # how deep under the root trajectories (ENV/[ENV/]Easy/P000) are searched
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "fx": POSITIVE,
+        "fy": POSITIVE,
+        "cx": FINITE,
+        "cy": FINITE,
+        "sky_depth_m": POSITIVE_OR_INF,
+        "max_depth_m": POSITIVE_OR_INF,
+        "max_search_depth": NON_NEGATIVE,
+    }
 
 
 def _env_difficulty(traj: Path) -> tuple[str, str]:
@@ -80,7 +120,7 @@ def _env_difficulty(traj: Path) -> tuple[str, str]:
 @register
 class TartanAirSource(Source):
     name = "tartanair"
-    version = "1"
+    version = "2"  # 2: pixel_convention default int-centre
     description = (
         "TartanAir v1: AirSim stereo trajectories, 640x480, .npy planar depth in metres, fixed pinhole"
     )
@@ -140,13 +180,9 @@ class TartanAirSource(Source):
         o = self.options
         image = read_png_rgb(self.path(ref.file("rgb")))
         depth_path = self.path(ref.file("depth"))
-        depth = read_npy(depth_path)
-        if depth.ndim == 3 and depth.shape[-1] == 1:
+        depth = DEPTH_SPEC.check(depth_path, read_npy(depth_path))
+        if depth.ndim == 3:
             depth = depth[..., 0]
-        if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
-            raise ValueError(
-                f"{depth_path}: expected a 2-D numeric depth array, got {depth.dtype} {depth.shape}"
-            )
         depth = depth.astype(np.float32).astype(np.float64)
         check_hw(ref, self.root, rgb=image, depth=depth)
         k = corner_k(o.fx, o.fy, o.cx, o.cy, o.pixel_convention)

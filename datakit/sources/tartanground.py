@@ -12,8 +12,18 @@ Encoding (FIRM): depth is float32 metres packed into a 4-channel 8-bit PNG, **pl
 official reader views OpenCV's B, G, R, A buffer as little-endian float32, so on disk B = byte 0, G = 1, R = 2, A = 3
 (option ``depth_channel_order`` = "bgra"; reading the PNG's R, G, B, A as bytes 0..3 gives garbage).
 
-Intrinsics (FIRM): pinhole f = 320, principal point (320, 320) for 640x640, FoV 90 deg, in the **corner** convention
-(the official customizer builds K with 320 - 0.5 on an integer grid; the point-cloud example uses u + 0.5).
+Intrinsics (FIRM): pinhole f = 320, principal point (320, 320) for 640x640, FoV 90 deg. Pixel convention, the
+evidence both ways (0.5 px either way):
+- corner: this dataset's own code (castacks/tartanairpy, written for the v2 format) builds K with 320 - 0.5 on an
+  integer pixel grid in its customizer, and its point-cloud example back-projects ``u + 0.5`` with 320; the
+  Unreal renderer's symmetric frustum has its axis at W/2 in corner coordinates;
+- int-centre: TartanAir v1's flow generator (huyaoyu/ImageFlow) used the same 320 on the grid ``u = 0 .. W-1``
+  -- but that is v1's code, for v1's data.
+Default **corner**: the dataset's own code decides it (unchanged).
+
+Encoding check: every decoded depth is checked against ``DEPTH_SPEC`` (float32, finite values 0 or 1 mm .. 10^7 m,
++inf and NaN allowed); bytes that decode to implausible floats (a wrong channel order, a PNG of another kind)
+send the frame to failures with the values found.
 
 Sky: ``seg_label_map.json`` ``{"name_map": {class: value}}`` per environment; the sky value differs per environment
 (e.g. 64, 160, 7, 208) and is the entry named ``sky`` (some envs ``skysphere``, ``sky0``: option ``sky_names``). Depth
@@ -35,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_json, read_png_float32_rgba, read_png_rgb, read_png_u8
 from datakit.geometry import PixelConvention
 from datakit.schema import Sample
@@ -50,10 +61,27 @@ from datakit.sources._common_ii import (
     rel,
     walk_dirs,
 )
-from datakit.sources.base import Discovery, Excluded, SampleRef, Source
+from datakit.sources.base import (
+    FINITE,
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_OR_INF,
+    Discovery,
+    Excluded,
+    SampleRef,
+    Source,
+)
 
 TRAJ = re.compile(r"^P\d+$")
 LABEL_MAP = "seg_label_map.json"
+DEPTH_SPEC = ArraySpec(
+    "TartanGround depth",
+    kinds="f",
+    finite_range=(1e-3, 1e7),
+    nan_ok=True,
+    posinf_ok=True,
+    doc="float32 metres in the 4 bytes of an RGBA8 PNG, planar z, sky a very large value",
+)
 
 
 @dataclass
@@ -71,6 +99,14 @@ class TartanGroundOptions:
     cameras: tuple[str, ...] = ()  # restrict to these cameras (e.g. lcam_front); empty = every image_<cam> folder
     max_search_depth: int = 6  # how deep under the root <Env>/Data_<robot>/P<nnnn> folders are searched
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "fx": POSITIVE,
+        "fy": POSITIVE,
+        "cx": FINITE,
+        "cy": FINITE,
+        "sky_depth_m": POSITIVE_OR_INF,
+        "max_search_depth": NON_NEGATIVE,
+    }
 
 
 @functools.lru_cache(maxsize=64)
@@ -193,8 +229,9 @@ cam in {lcam,rcam}_{front,left,right,back,top,bottom}"""
     def load(self, ref: SampleRef) -> Sample:
         o = self.options
         image = read_png_rgb(self.path(ref.file("rgb")))
-        depth = read_png_float32_rgba(self.path(ref.file("depth")), channel_order=o.depth_channel_order)
-        depth = depth.astype(np.float64)
+        depth_path = self.path(ref.file("depth"))
+        depth = read_png_float32_rgba(depth_path, channel_order=o.depth_channel_order)
+        depth = DEPTH_SPEC.check(depth_path, depth).astype(np.float64)
         k = corner_k(o.fx, o.fy, o.cx, o.cy, o.pixel_convention)
 
         with np.errstate(invalid="ignore"):
