@@ -1,20 +1,35 @@
-"""Zarr v3 shard stores: the unit of writing, publishing and failure.
+"""Zarr v3 shard stores: the unit of writing, publishing and failure, and THE reader of them.
 
 One shard is one zarr v3 group (a directory ``shards/<name>.zarr``) holding a few dozen samples. Inside it,
 samples of one resolution share a subgroup ``r<H>x<W>`` with three arrays whose first axis is the sample
 index and whose chunk is exactly one sample; zarr's sharding codec packs all chunks of an array into one
-file, so a shard is a handful of files however many samples it holds, and a reader still fetches one
-sample with one ranged read. A shard is written whole by one task under a temporary name and renamed into
-place, so a reader never sees a half-written shard and a crashed task leaves nothing behind but a temp dir.
+file with an index at its end, so a shard is a handful of files however many samples it holds, and a reader
+fetches one sample with one ranged read per array. A shard is written whole by one task under a temporary
+name and renamed into place, so a reader never sees a half-written shard.
 
-Stored arrays per subgroup (N samples of H x W):
+Format 2 (``shard_format_version`` in the root group's attributes; format 1 shards stay readable):
 
-* ``image``  uint8  (N, H, W, 3)
-* ``points`` float16 (N, H, W, 3): camera-space metres; invalid and sky pixels are 0. float16 rounds each
-  coordinate to a relative error of at most 2^-11, so the stored point differs from the true one by at most
-  2^-11 ~ 4.9e-4 of its norm, inside the 1e-3 budget, at half the bytes of float32. A subgroup whose points
-  would overflow float16 (|coordinate| > 65000 m) is stored as float32 instead; the dtype is recorded.
-* ``mask``   uint8  (N, H, W): bit 0 = valid, bit 1 = sky.
+* ``image``  uint8 (N, H, W, 3), codec ``datakit.image``: lossless planar delta + zstd by default, or an
+  opt-in JPEG (``image_codec="jpeg:95"``); recorded in the group attributes and the manifest metadata.
+* ``points`` float16 or float32 (N, H, W, 3), codec ``datakit.pointmap`` (lossless on the stored dtype;
+  ``datakit.shard_codecs`` explains it). camera-space metres; invalid and sky pixels are 0. float16 (the
+  default) rounds each coordinate to a relative error of at most 2^-11, so a stored point is within 2^-11
+  ~ 4.9e-4 of its norm; ``points_dtype="float32"`` (the benchmark converters' default: far ground truth
+  needs it) keeps the converter's values. A float16 group whose points would overflow (|coordinate| >
+  65000 m) is stored as float32 instead; the dtype is recorded.
+* ``mask``   uint8 (N, H, W), bytes + zstd: bit 0 = valid, bit 1 = sky.
+
+Every stored chunk ends in a crc32c (zarr's ``crc32c`` codec, inner chunk codecs), and so does each shard
+index: a flipped byte anywhere is a ``ShardCorruptError``, never silently wrong data. Format 1 had no
+per-chunk checksum (its chunks are ``bytes`` + ``zstd``).
+
+Reading: ``ShardReader`` gets its bytes through a ``datakit.storage.Store`` (a local directory or an object
+store): per array, its ``zarr.json`` once and its shard index once (one suffix read), then exactly one
+ranged read per sample; chunks are decoded with numpy + numcodecs (``DirectArray``), ~8x faster than zarr's
+generic path at 256. A layout it does not know goes through zarr's own API (the reference the direct path is
+tested against). Chunks zarr never wrote (all fill value: a black image, a sample with neither valid nor sky
+pixels) read as the fill value. Shard paths from a manifest are keys under the dataset root: ``..`` or an
+absolute path is refused. Decoded points must be finite.
 """
 
 from __future__ import annotations
@@ -23,22 +38,44 @@ import json
 import os
 import shutil
 import uuid
+from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from datakit.schema import Sample
+from datakit.shard_codecs import (
+    IMAGE_CODEC,
+    POINTMAP_CODEC,
+    ImageCodecSpec,
+    decode_image,
+    decode_points,
+    zarr_codecs,
+)
+from datakit.storage import Store, StoreError, check_key, is_url, open_store
 
-SHARD_FORMAT_VERSION = 1
+SHARD_FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
 POINTS_DTYPE = "float16"
+POINTS_DTYPES = ("float16", "float32")
 POINTS_RELATIVE_ERROR = 2.0**-11
 FLOAT16_SAFE_MAX = 65000.0
 MASK_VALID = 1
 MASK_SKY = 2
 ZSTD_LEVEL = 3
 SHARDS_DIR = "shards"
+ARRAYS = ("image", "points", "mask")
+
+
+class ShardCorruptError(ValueError):
+    """A stored chunk or index fails its checksum or does not decode: the shard is damaged."""
+
+
+class ShardFormatError(ValueError):
+    """A shard of a format version this code does not read."""
 
 
 @dataclass(frozen=True)
@@ -63,24 +100,45 @@ def decode_mask(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (mask & MASK_VALID) != 0, (mask & MASK_SKY) != 0
 
 
-def choose_points_dtype(points: np.ndarray) -> str:
-    """float16 unless a coordinate would overflow it."""
-    return POINTS_DTYPE if float(np.max(np.abs(points), initial=0.0)) <= FLOAT16_SAFE_MAX else "float32"
+def check_points_dtype(points_dtype: str) -> str:
+    if points_dtype not in POINTS_DTYPES:
+        raise ValueError(f"points dtype {points_dtype!r}: allowed are {', '.join(POINTS_DTYPES)}")
+    return points_dtype
 
 
-def write_shard(out_root: str | Path, shard_name: str, samples: list[Sample]) -> list[StoredSample]:
+def choose_points_dtype(points: np.ndarray, wanted: str = POINTS_DTYPE) -> str:
+    """``wanted``, except float16 becomes float32 where a coordinate would overflow it."""
+    if check_points_dtype(wanted) == "float32":
+        return "float32"
+    return "float16" if float(np.max(np.abs(points), initial=0.0)) <= FLOAT16_SAFE_MAX else "float32"
+
+
+# --- writing ----------------------------------------------------------------------------------------------
+
+
+def write_shard(
+    out_root: str | Path,
+    shard_name: str,
+    samples: list[Sample],
+    *,
+    points_dtype: str = POINTS_DTYPE,
+    image_codec: str | ImageCodecSpec = "lossless",
+) -> list[StoredSample]:
     """Write ``samples`` as one shard, atomically; return where each sample landed (in input order).
 
     Any existing shard of that name is replaced (re-running a task is always safe).
     """
     import zarr
-    from zarr.codecs import ZstdCodec
+    from zarr.codecs import Crc32cCodec, ZstdCodec
 
+    check_points_dtype(points_dtype)
+    spec = ImageCodecSpec.parse(image_codec)
     out_root = Path(out_root)
     shards_dir = out_root / SHARDS_DIR
     shards_dir.mkdir(parents=True, exist_ok=True)
     final = shards_dir / f"{shard_name}.zarr"
     tmp = shards_dir / f".tmp-{shard_name}-{uuid.uuid4().hex[:8]}.zarr"
+    points_codec, image_serializer = zarr_codecs(ZSTD_LEVEL, spec)
 
     by_res: dict[str, list[int]] = {}
     for i, s in enumerate(samples):
@@ -93,28 +151,35 @@ def write_shard(out_root: str | Path, shard_name: str, samples: list[Sample]) ->
         for gname, idxs in by_res.items():
             group = root.create_group(gname)
             h, w = samples[idxs[0]].height, samples[idxs[0]].width
-            n = len(idxs)
             images = np.stack([samples[i].image for i in idxs])
             points = np.stack([samples[i].points for i in idxs])
             masks = np.stack([encode_mask(samples[i].valid, samples[i].sky) for i in idxs])
-            pdtype = choose_points_dtype(points)
-            for name, arr, dtype in (
-                ("image", images, "uint8"),
-                ("points", points, pdtype),
-                ("mask", masks, "uint8"),
+            pdtype = choose_points_dtype(points, points_dtype)
+            for name, arr, dtype, serializer, compressors in (
+                ("image", images, "uint8", image_serializer, [Crc32cCodec()]),
+                ("points", points, pdtype, points_codec, [Crc32cCodec()]),
+                ("mask", masks, "uint8", "auto", [ZstdCodec(level=ZSTD_LEVEL), Crc32cCodec()]),
             ):
-                chunk = (1, *arr.shape[1:])
                 a = group.create_array(
                     name,
                     shape=arr.shape,
-                    chunks=chunk,
+                    chunks=(1, *arr.shape[1:]),
                     shards=arr.shape,
                     dtype=dtype,
-                    compressors=ZstdCodec(level=ZSTD_LEVEL),
+                    serializer=serializer,
+                    compressors=compressors,
                     fill_value=0,
                 )
                 a[...] = arr.astype(dtype, copy=False)
-            group.attrs.update({"height": h, "width": w, "count": n, "points_dtype": pdtype})
+            group.attrs.update(
+                {
+                    "height": h,
+                    "width": w,
+                    "count": len(idxs),
+                    "points_dtype": pdtype,
+                    "image_codec": str(spec),
+                }
+            )
             for j, i in enumerate(idxs):
                 placed[i] = StoredSample(f"{SHARDS_DIR}/{shard_name}.zarr", gname, j, pdtype)
         if final.exists():
@@ -126,39 +191,270 @@ def write_shard(out_root: str | Path, shard_name: str, samples: list[Sample]) ->
     return [placed[i] for i in range(len(samples))]
 
 
-class ShardReader:
-    """Reads samples from the shards under one output root; opens each shard lazily and keeps it open.
+# --- reading ----------------------------------------------------------------------------------------------
 
-    Create it inside the process that reads (zarr starts an event-loop thread; do not fork after that).
+_MAX_U64 = 2**64 - 1
+_DIRECT_INNER = {
+    ("bytes", "zstd"): "zstd",  # format 1 (no per-chunk checksum)
+    ("bytes", "zstd", "crc32c"): "zstd",
+    (POINTMAP_CODEC, "crc32c"): "points",
+    (IMAGE_CODEC, "crc32c"): "image",
+}
+
+
+class _NotDirect(Exception):
+    """The array is not in a layout ``DirectArray`` knows; read it through zarr instead."""
+
+
+def _crc32c(data: memoryview) -> bytes:
+    import google_crc32c
+
+    return np.uint32(google_crc32c.value(data)).tobytes()
+
+
+class DirectArray:
+    """One array of a shard in ``write_shard``'s layout, read through a ``Store`` without zarr's machinery.
+
+    That layout is one zarr v3 shard file per array (``sharding_indexed``, index at the end with a crc32c,
+    inner chunk = one sample). Opening reads ``zarr.json`` and the index (one suffix read); reading sample k
+    is one ranged read, a checksum and one decode. ``location`` is a store (with ``prefix`` the array's key
+    inside it) or a local array directory. Anything it does not know raises ``_NotDirect``.
     """
 
-    def __init__(self, root: str | Path) -> None:
-        self.root = str(root)
-        self._groups: dict[tuple[str, str], object] = {}
+    def __init__(self, location: str | os.PathLike | Store, prefix: str = "") -> None:
+        self.store: Store = open_store(location) if isinstance(location, (str, os.PathLike)) else location
+        base = f"{prefix.rstrip('/')}/" if prefix else ""
+        meta = json.loads(self.store.read_bytes(base + "zarr.json"))
+        shape = [int(v) for v in meta.get("shape", [])]
+        try:
+            (codec,) = meta["codecs"]
+            cfg = codec["configuration"]
+            inner = tuple(c["name"] for c in cfg["codecs"])
+            ok = (
+                codec["name"] == "sharding_indexed"
+                and len(shape) >= 2
+                and meta["chunk_grid"]["configuration"]["chunk_shape"] == shape
+                and cfg["chunk_shape"] == [1, *shape[1:]]
+                and inner in _DIRECT_INNER
+                and cfg["codecs"][0].get("configuration", {}).get("endian", "little") == "little"
+                and [c["name"] for c in cfg["index_codecs"]] == ["bytes", "crc32c"]
+                and cfg.get("index_location", "end") == "end"
+                and meta["chunk_key_encoding"]["name"] == "default"
+                and meta["chunk_key_encoding"].get("configuration", {}).get("separator", "/") == "/"
+            )
+            dtype = np.dtype(meta["data_type"]).newbyteorder("<")
+            fill = meta.get("fill_value", 0)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise _NotDirect(str(exc)) from exc
+        if not ok:
+            raise _NotDirect(f"{self.store.join(base + 'zarr.json')}: not a layout the direct reader knows")
+        self.kind = _DIRECT_INNER[inner]
+        self.checksum = inner[-1] == "crc32c"
+        self.key = base + "/".join(["c"] + ["0"] * len(shape))
+        self.path = self.store.join(self.key)
+        self.shape = tuple(shape)
+        self.dtype = dtype
+        self.fill_value = np.asarray(fill, dtype=dtype) if not isinstance(fill, str) else np.array(0, dtype)
+        n = shape[0]
+        nbytes = n * 16 + 4
+        try:
+            raw = memoryview(self.store.read_suffix(self.key, nbytes))
+        except StoreError as exc:
+            raise ShardCorruptError(
+                f"{self.path}: too short for a shard index of {n} chunks ({exc})"
+            ) from exc
+        if _crc32c(raw[:-4]) != bytes(raw[-4:]):
+            raise ShardCorruptError(f"{self.path}: shard index checksum mismatch (the shard is damaged)")
+        self.index = np.frombuffer(raw[:-4], "<u8").reshape(n, 2)
 
-    def _group(self, shard: str, group: str):
-        key = (shard, group)
-        g = self._groups.get(key)
-        if g is None:
-            import zarr
+    def __len__(self) -> int:
+        return self.shape[0]
 
-            g = zarr.open_group(_join(self.root, shard), mode="r")[group]
-            self._groups[key] = g
-        return g
+    def __getitem__(self, k: int) -> np.ndarray:
+        k = int(k)
+        if not 0 <= k < self.shape[0]:
+            raise IndexError(f"{self.path}: sample {k} out of range (the shard holds {self.shape[0]})")
+        off, nb = (int(v) for v in self.index[k])
+        if off == _MAX_U64 and nb == _MAX_U64:  # zarr writes no chunk that is all fill value
+            return np.full(self.shape[1:], self.fill_value, self.dtype)
+        buf = memoryview(self.store.read_range(self.key, off, nb))
+        if self.checksum:
+            if nb < 4 or _crc32c(buf[:-4]) != bytes(buf[-4:]):
+                raise ShardCorruptError(f"{self.path}: chunk {k} checksum mismatch (the shard is damaged)")
+            buf = buf[:-4]
+        try:
+            if self.kind == "points":
+                return decode_points(buf, self.shape[1:], self.dtype)
+            if self.kind == "image":
+                return decode_image(buf, self.shape[1:])
+            from numcodecs import Zstd
+
+            arr = np.frombuffer(Zstd().decode(buf), self.dtype)
+        except ShardCorruptError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any decoder's error: a damaged chunk
+            raise ShardCorruptError(
+                f"{self.path}: chunk {k} does not decode: {type(exc).__name__}: {exc}"
+            ) from exc
+        if arr.size != int(np.prod(self.shape[1:])):
+            raise ShardCorruptError(
+                f"{self.path}: chunk {k} decodes to {arr.size} values, expected {self.shape[1:]}"
+            )
+        return arr.reshape(self.shape[1:])
+
+    def close(self) -> None:
+        close_key = getattr(self.store, "close_key", None)
+        if close_key is not None:
+            close_key(self.key)
+
+
+def _check_location(shard: str, group: str) -> str:
+    """The shard's key under the root; a shard path leaving the root or a group that is not a name is refused."""
+    try:
+        key = check_key(shard)
+    except ValueError as exc:
+        raise ValueError(
+            f"shard path {shard!r} refused: {exc} (shard paths are relative to the dataset root)"
+        ) from exc
+    if not isinstance(group, str) or not group or "/" in group or "\\" in group or group in (".", ".."):
+        raise ValueError(f"group {group!r} of shard {shard!r} is not a subgroup name")
+    return key
+
+
+class ShardReader:
+    """Reads samples from the shards under one dataset root (a directory or an object-store URL).
+
+    Each (shard, group) is opened once and kept (LRU, ``capacity``); shard format versions are checked once
+    per shard. ``direct=False`` reads through zarr (the reference). Create it in the process that reads.
+    """
+
+    def __init__(self, root: str | Path | Store, *, direct: bool = True, capacity: int = 64) -> None:
+        if isinstance(root, (str, Path)):
+            self.root = str(root)
+            try:
+                self.store: Store | None = open_store(self.root)
+            except StoreError:
+                if not is_url(self.root):
+                    raise
+                self.store = None  # a URL scheme datakit.storage does not serve yet: zarr reads it
+        else:
+            self.store, self.root = root, root.url
+        self.direct = direct
+        self.capacity = capacity
+        self._open: OrderedDict[tuple[str, str], tuple[Any, Any, Any]] = OrderedDict()
+        self._versions: dict[str, int] = {}
+
+    def _url(self, key: str) -> str:
+        return self.store.join(key) if self.store is not None else self.root.rstrip("/") + "/" + key
+
+    def format_version(self, shard: str) -> int:
+        key = _check_location(shard, "r")
+        v = self._versions.get(key)
+        if v is None:
+            if self.store is not None:
+                try:
+                    attrs = json.loads(self.store.read_bytes(f"{key}/zarr.json")).get("attributes", {})
+                except json.JSONDecodeError as exc:
+                    raise ShardCorruptError(f"{self._url(key)}/zarr.json: not JSON ({exc})") from exc
+            else:
+                import zarr
+
+                attrs = dict(zarr.open_group(self._url(key), mode="r").attrs)
+            v = int(attrs.get("shard_format_version", 1))
+            if v not in READABLE_FORMAT_VERSIONS:
+                raise ShardFormatError(
+                    f"{self._url(key)}: shard format version {v}; this datakit reads versions "
+                    f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))} (convert again, or upgrade datakit)"
+                )
+            self._versions[key] = v
+        return v
+
+    def _open_arrays(self, key: str, group: str) -> tuple[Any, Any, Any]:
+        if self.direct and self.store is not None:
+            try:
+                return tuple(DirectArray(self.store, f"{key}/{group}/{name}") for name in ARRAYS)
+            except _NotDirect:
+                pass
+        import zarr
+
+        from datakit.shard_codecs import _zarr_codecs
+
+        _zarr_codecs()  # format 2's codecs must be registered before zarr opens the arrays
+        g = zarr.open_group(self._url(key), mode="r")[group]
+        return tuple(g[name] for name in ARRAYS)
+
+    def arrays(self, shard: str, group: str) -> tuple[Any, Any, Any]:
+        """(image, points, mask) array objects of one group (``DirectArray`` or zarr arrays)."""
+        key = _check_location(shard, group)
+        arrs = self._open.get((key, group))
+        if arrs is None:
+            self.format_version(shard)
+            arrs = self._open_arrays(key, group)
+            self._open[(key, group)] = arrs
+            while len(self._open) > self.capacity:
+                _, old = self._open.popitem(last=False)
+                for a in old:
+                    if isinstance(a, DirectArray):
+                        a.close()
+        else:
+            self._open.move_to_end((key, group))
+        return arrs
+
+    def read(self, shard: str, group: str, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(image uint8 HxWx3, points HxWx3 as stored (float16 or float32), mask uint8 HxW); read-only.
+
+        Raises ``ShardCorruptError`` on a checksum mismatch, an undecodable chunk or non-finite points."""
+        image, points, mask = (np.asarray(a[int(index)]) for a in self.arrays(shard, group))
+        if not np.isfinite(points).all():
+            bad = int((~np.isfinite(points)).any(axis=-1).sum())
+            raise ShardCorruptError(
+                f"{self._url(shard)}[{group}][{index}]: {bad} points decode to non-finite values (damaged shard)"
+            )
+        return image, points, mask
 
     def read_arrays(self, shard: str, group: str, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(image uint8 HxWx3, points float32 HxWx3, mask uint8 HxW)."""
-        g = self._group(shard, group)
-        image = np.asarray(g["image"][index])
-        points = np.asarray(g["points"][index], dtype=np.float32)
-        mask = np.asarray(g["mask"][index])
-        return image, points, mask
+        image, points, mask = self.read(shard, group, index)
+        return image, points.astype(np.float32), mask
+
+    def close(self) -> None:
+        while self._open:
+            _, arrs = self._open.popitem()
+            for a in arrs:
+                if isinstance(a, DirectArray):
+                    a.close()
+
+
+class ShardCache:
+    """Readers for several dataset roots (a mixture), one ``ShardReader`` per root; the loader's reader."""
+
+    def __init__(self, capacity: int = 64, direct: bool = True) -> None:
+        self.capacity = capacity
+        self.direct = direct
+        self._readers: dict[str, ShardReader] = {}
+
+    def reader(self, root: str) -> ShardReader:
+        r = self._readers.get(root)
+        if r is None:
+            r = self._readers[root] = ShardReader(root, direct=self.direct, capacity=self.capacity)
+        return r
+
+    def arrays(self, root: str, shard: str, group: str) -> tuple[Any, Any, Any]:
+        return self.reader(root).arrays(shard, group)
+
+    def read(
+        self, root: str, shard: str, group: str, index: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.reader(root).read(shard, group, index)
 
 
 def _join(root: str, rel: str) -> str:
     if "://" in root:
         return root.rstrip("/") + "/" + rel
     return str(Path(root) / rel)
+
+
+# --- samples from manifest rows ---------------------------------------------------------------------------
 
 
 def sample_from_row(reader: ShardReader, row: dict) -> Sample:
@@ -182,19 +478,21 @@ def _manifest_rows(manifest_path: str | Path) -> tuple[str, list[dict]]:
     from datakit.manifest import read_manifest
 
     table = read_manifest(manifest_path)
-    root = (
-        str(Path(manifest_path).parent)
-        if "://" not in str(manifest_path)
-        else str(manifest_path).rsplit("/", 1)[0]
-    )
+    p = str(manifest_path)
+    if is_url(p):
+        root = p.rsplit("/", 1)[0] if p.endswith(".parquet") else p.rstrip("/")
+    else:
+        root = str(Path(p).parent) if not Path(p).is_dir() else p
     return root, table.to_pylist()
 
 
 def iter_manifest_samples(manifest_path: str | Path) -> Iterator[Sample]:
     root, rows = _manifest_rows(manifest_path)
-    reader = ShardReader(root)
+    readers: dict[str, ShardReader] = {}
     for row in rows:
-        yield sample_from_row(ShardReader(row["root"]) if row.get("root") else reader, row)
+        r = row.get("root") or root
+        reader = readers.get(r) or readers.setdefault(r, ShardReader(r))
+        yield sample_from_row(reader, row)
 
 
 def read_manifest_sample(manifest_path: str | Path, row_index: int) -> Sample:

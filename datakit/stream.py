@@ -40,14 +40,20 @@ Epochs. ``epoch_size`` is the mixture spec's ``epoch_size`` if set, else the tot
 N_d); ``steps_per_epoch = epoch_size // (batch_size * world_size)`` is what a trainer converts epochs with.
 For a single dataset an epoch of steps is (up to the remainder) one permutation.
 
-Batch dict: ``image`` (B,3,S,S) float32 in [0,1], ``points`` (B,3,S,S) float32 metres (camera space, OpenCV
-axes; invalid and sky pixels 0), ``valid`` / ``sky`` (B,S,S) bool, ``id`` / ``dataset`` list[str], ``step``
-(per-rank batch index), ``skipped`` (the producing process's cumulative skip count), ``worker``, ``pid``.
-In evaluation the last batch of a rank may be short, and ranks may differ by one batch.
+Batch contract (what crosses the DataLoader's process boundary): ``image`` (B,3,S,S) **uint8** RGB 0..255;
+``points`` (B,3,S,S) camera-space metres (OpenCV axes; invalid and sky pixels 0) in **float16**, or float32
+when any sample of the batch is stored as float32 (a shard group beyond float16's range, or a converter's
+float32 option) -- in both cases exactly the stored values, never rounded; ``valid`` / ``sky`` (B,S,S) bool;
+``id`` / ``dataset`` list[str], ``step`` (per-rank batch index), ``skipped`` (the producing process's
+cumulative skip count), ``worker``, ``pid``. That is 11 bytes a pixel instead of 26 with float32 image and
+points. The trainer widens on its device with ``pointdit.batch.to_device`` (pinned, non-blocking copies;
+image / 255 -> float32 in [0,1], points -> float32). In evaluation the last batch of a rank may be short,
+and ranks may differ by one batch.
 
 Reading. Shards are opened lazily inside each worker process (re-opened after a fork, never in
-``__init__``). Local shards in ``write_shard``'s layout are read directly (one ``pread`` and one zstd
-decode per array, ``DirectArray``); URLs and any other layout go through zarr.
+``__init__``) by ``datakit.shards``' one reader (``ShardCache``: a ``ShardReader`` per dataset root; one
+ranged read, a checksum and one decode per array). A checksum mismatch or non-finite points raise there,
+so such a sample is skipped like any other unreadable one.
 """
 
 from __future__ import annotations
@@ -69,15 +75,16 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from datakit.augment import AugmentConfig, augment, sample_rng
+from datakit.augment import DEFAULT_TRAIN_PRESET, AugmentConfig, augment_into, sample_rng
 from datakit.manifest import MANIFEST_FILE
-from datakit.shards import MASK_SKY, MASK_VALID
+from datakit.shards import MASK_SKY, MASK_VALID, DirectArray, ShardCache  # noqa: F401 - re-exported
 
 log = logging.getLogger("datakit.stream")
 
 SEQUENCE_VERSION = 1  # bump when the position -> row function changes (it invalidates resume)
 DRAW_BLOCK = 4096
 _TAG_DRAW, _TAG_EPOCH, _TAG_SUBSTITUTE = 0xD7A3, 0xE90C, 0x5B57
+_POINT_DTYPES = (np.dtype("float16"), np.dtype("float32"))  # what the batch contract carries, as stored
 
 
 # --- the row index --------------------------------------------------------------------------------------------
@@ -139,7 +146,9 @@ def load_rows(source: str | Path) -> RowIndex:
         p = str(Path(p) / MANIFEST_FILE)
     if "://" not in p and not Path(p).exists():
         raise FileNotFoundError(f"no manifest or mixture at {p}")
-    schema = pq.read_schema(p)
+    from datakit.mixture import read_parquet_schema
+
+    schema = read_parquet_schema(p)  # a non-parquet file is described, not "Parquet file size is 5 bytes"
     names = set(schema.names)
     need = {"id", "shard", "group", "index", "height", "width", "dataset"}
     if not need <= names:
@@ -261,157 +270,21 @@ class Sequence:
         return int(comp_rows[int(rng.integers(0, len(comp_rows)))])
 
 
-# --- reading shards -------------------------------------------------------------------------------------------
-
-
-def _join(root: str, rel: str) -> str:
-    if "://" in root:
-        return root.rstrip("/") + "/" + rel
-    return str(Path(root) / rel)
-
-
-_MAX_U64 = 2**64 - 1
-
-
-class _NotDirect(Exception):
-    """The array is not in the exact layout ``write_shard`` produces; read it through zarr instead."""
-
-
-class DirectArray:
-    """One array of a local shard written by ``datakit.shards.write_shard``, read without zarr's machinery.
-
-    That layout is one zarr v3 shard file per array (``sharding_indexed``, index at the end with a crc32c,
-    inner chunk = one sample, codecs bytes(little) + zstd). Reading a sample is then one ``pread`` of its
-    compressed bytes and one zstd decode, which is what a sample costs anyway; zarr's generic path adds
-    about 1 ms of event-loop round trips per array (three per sample), more than the decode at 256.
-    Anything else (other codecs, several shard files, a URL) raises ``_NotDirect`` and zarr is used.
-    """
-
-    def __init__(self, array_dir: str) -> None:
-        meta_path = os.path.join(array_dir, "zarr.json")
-        with open(meta_path) as f:
-            meta = json.load(f)
-        shape = [int(v) for v in meta.get("shape", [])]
-        try:
-            (codec,) = meta["codecs"]
-            cfg = codec["configuration"]
-            ok = (
-                codec["name"] == "sharding_indexed"
-                and meta["chunk_grid"]["configuration"]["chunk_shape"] == shape
-                and cfg["chunk_shape"] == [1, *shape[1:]]
-                and [c["name"] for c in cfg["codecs"]] == ["bytes", "zstd"]
-                and cfg["codecs"][0].get("configuration", {}).get("endian", "little") == "little"
-                and [c["name"] for c in cfg["index_codecs"]] == ["bytes", "crc32c"]
-                and cfg.get("index_location", "end") == "end"
-                and meta["chunk_key_encoding"]["configuration"].get("separator", "/") == "/"
-                and meta["chunk_key_encoding"]["name"] == "default"
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise _NotDirect(str(exc)) from exc
-        if not ok or not shape:
-            raise _NotDirect(f"{array_dir}: not the write_shard layout")
-        from numcodecs import Zstd
-
-        self.path = os.path.join(array_dir, "c", *(["0"] * len(shape)))
-        self.shape = tuple(shape)
-        self.dtype = np.dtype(meta["data_type"]).newbyteorder("<")
-        self._zstd = Zstd()
-        self._fd = os.open(self.path, os.O_RDONLY)
-        n = shape[0]
-        size = os.fstat(self._fd).st_size
-        nbytes = n * 16 + 4
-        raw = os.pread(self._fd, nbytes, size - nbytes) if size >= nbytes else b""
-        if len(raw) != nbytes:
-            raise ValueError(f"{self.path}: {size} bytes, too short for a shard index of {n} chunks")
-        import google_crc32c
-
-        if np.uint32(google_crc32c.value(raw[:-4])).tobytes() != raw[-4:]:
-            raise ValueError(f"{self.path}: shard index checksum mismatch (corrupt shard)")
-        self.index = np.frombuffer(raw[:-4], "<u8").reshape(n, 2)
-
-    def __getitem__(self, k: int) -> np.ndarray:
-        off, nb = (int(v) for v in self.index[k])
-        if off == _MAX_U64:
-            raise ValueError(f"{self.path}: chunk {k} was never written")
-        buf = os.pread(self._fd, nb, off)
-        if len(buf) != nb:
-            raise ValueError(f"{self.path}: chunk {k} truncated ({len(buf)} of {nb} bytes)")
-        arr = np.frombuffer(self._zstd.decode(buf), self.dtype)
-        if arr.size != int(np.prod(self.shape[1:])):
-            raise ValueError(
-                f"{self.path}: chunk {k} decodes to {arr.size} values, expected {self.shape[1:]}"
-            )
-        return arr.reshape(self.shape[1:])
-
-    def close(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
-
-    def __del__(self) -> None:
-        self.close()
-
-
-class ShardCache:
-    """Open arrays of recently used shard groups (LRU), one cache per process; opened on first use.
-
-    Local shards in ``write_shard``'s layout are read directly (``DirectArray``); anything else, and every
-    URL, through zarr. ``direct=False`` forces zarr (the reference the fast path is tested against).
-    """
-
-    def __init__(self, capacity: int = 64, direct: bool = True) -> None:
-        self.capacity = capacity
-        self.direct = direct
-        self._open: OrderedDict[tuple[str, str, str], tuple[Any, Any, Any]] = OrderedDict()
-
-    def _open_arrays(self, root: str, shard: str, group: str) -> tuple[Any, Any, Any]:
-        path = _join(root, shard)
-        if self.direct and "://" not in path:
-            try:
-                return tuple(
-                    DirectArray(os.path.join(path, group, name)) for name in ("image", "points", "mask")
-                )
-            except _NotDirect:
-                pass
-        import zarr
-
-        g = zarr.open_group(path, mode="r")[group]
-        return g["image"], g["points"], g["mask"]
-
-    def arrays(self, root: str, shard: str, group: str) -> tuple[Any, Any, Any]:
-        key = (root, shard, group)
-        arrs = self._open.get(key)
-        if arrs is None:
-            arrs = self._open_arrays(root, shard, group)
-            self._open[key] = arrs
-            while len(self._open) > self.capacity:
-                _, old = self._open.popitem(last=False)
-                for a in old:
-                    if isinstance(a, DirectArray):
-                        a.close()
-        else:
-            self._open.move_to_end(key)
-        return arrs
-
-    def read(
-        self, root: str, shard: str, group: str, index: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(image uint8 HxWx3, points HxWx3 as stored (float16 or float32), mask byte uint8 HxW); read-only."""
-        image, points, mask = self.arrays(root, shard, group)
-        return np.asarray(image[index]), np.asarray(points[index]), np.asarray(mask[index])
+# --- reading shards: datakit.shards is the one reader (DirectArray / ShardCache re-exported here) ---------
 
 
 # --- the stream -----------------------------------------------------------------------------------------------
 
 
 class PointMapStream(IterableDataset):
-    """Batches of the design's contract: ``image`` (B,3,S,S) float32 in [0,1], ``points`` (B,3,S,S) float32
-    camera-space metres, ``valid`` / ``sky`` (B,S,S) bool, ``id`` / ``dataset`` list[str], plus ``step`` (the
-    per-rank batch index), ``skipped`` (the producing worker's cumulative skip count) and ``worker``.
+    """Batches of the contract in the module docstring: ``image`` (B,3,S,S) uint8, ``points`` (B,3,S,S) float16
+    (float32 when a sample is stored so) camera-space metres, ``valid`` / ``sky`` (B,S,S) bool, ``id`` /
+    ``dataset`` list[str], plus ``step``, ``skipped``, ``worker`` and ``pid``. ``pointdit.batch.to_device``
+    turns one into float32 tensors on the trainer's device.
 
     ``source``: a mixture parquet (``datakit mix``), a manifest parquet or a conversion output directory.
-    ``augment``: an ``AugmentConfig``, a preset name ("stage1", "stage2", "none") or None (training: stage2's
-    policy, which at S = 256 on 320x240 SceneNet is exactly stage 1's); ignored in evaluation
+    ``augment``: an ``AugmentConfig``, a preset name (``datakit.augment.PRESETS``) or None (training:
+    ``DEFAULT_TRAIN_PRESET``, stage2, which at S = 256 on 320x240 SceneNet is exactly stage 1); ignored in evaluation
     (``train=False``: shorter side to S, centre crop, every row once in order; the last batch may be short).
     ``steps``: stop after this many per-rank batches (None: endless when training).
     ``epoch_size``: samples per epoch, overriding the mixture spec's (default: the total number of rows).
@@ -448,11 +321,9 @@ class PointMapStream(IterableDataset):
         self.max_retries = max_retries
         self.shard_cache = shard_cache
         if not self.train:
-            self.augment = AugmentConfig.none()
-        elif augment is None:
-            self.augment = AugmentConfig.stage2()
-        elif isinstance(augment, str):
-            self.augment = AugmentConfig.preset(augment)
+            self.augment = AugmentConfig.preset("none")
+        elif augment is None or isinstance(augment, str):
+            self.augment = AugmentConfig.preset(augment or DEFAULT_TRAIN_PRESET)
         else:
             self.augment = augment
         self.rows = load_rows(self.source)
@@ -623,6 +494,11 @@ class PointMapStream(IterableDataset):
             raise ValueError(
                 f"stored shapes {image.shape} {points.shape} {mask.shape}, manifest says {h}x{w}"
             )
+        if image.dtype != np.uint8 or mask.dtype != np.uint8 or points.dtype not in _POINT_DTYPES:
+            raise ValueError(
+                f"stored dtypes image {image.dtype}, points {points.dtype}, mask {mask.dtype}; the batch "
+                "contract takes uint8 image and mask and float16 or float32 points"
+            )
         return image, points, mask
 
     def _read_or_substitute(self, position: int, row: int) -> tuple[int, tuple]:
@@ -658,9 +534,10 @@ class PointMapStream(IterableDataset):
         start, n = self.batch_positions(step)
         rows = self.sequence().rows_at(start, n)
         size = self.resolution
-        # written per sample straight into the contract's layout: one conversion pass, no batch-sized temporaries
-        image_t = torch.empty((n, 3, size, size), dtype=torch.float32)
-        points_t = torch.empty((n, 3, size, size), dtype=torch.float32)
+        # written per sample straight into the contract's layout (uint8 image, points as stored): no conversion
+        # pass and no batch-sized temporaries on the worker; pointdit.batch.to_device widens on the device
+        image_t = torch.empty((n, 3, size, size), dtype=torch.uint8)
+        points_t = torch.empty((n, 3, size, size), dtype=torch.float16)
         msk = np.empty((n, size, size), np.uint8)
         ids, datasets = [], []
         keep = np.ones(n, bool)
@@ -672,15 +549,13 @@ class PointMapStream(IterableDataset):
             except _Unreadable:
                 keep[j] = False  # evaluation never substitutes: the sample is dropped from its batch
                 continue
+            if points.dtype != np.float16 and points_t.dtype == torch.float16:
+                points_t = points_t.float()  # a float32-stored sample: the batch goes float32 (exact widening)
             sid = self.rows.sample_id(row)
             rng = sample_rng(self.seed, g, sid) if (self.train and cfg.is_random) else None
-            a_img, a_pts, a_msk, _ = augment(image, points, mask, size, cfg, rng)
-            image_t[j].copy_(torch.from_numpy(a_img).permute(2, 0, 1))
-            points_t[j].copy_(torch.from_numpy(a_pts).permute(2, 0, 1))
-            msk[j] = a_msk
+            augment_into(image, points, mask, cfg, rng, image_t[j].numpy(), points_t[j].numpy(), msk[j])
             ids.append(sid)
             datasets.append(self.rows.comps[self.rows.comp_code[row]])
-        image_t.div_(255.0)
         if not keep.all():
             sel = torch.from_numpy(np.flatnonzero(keep))
             image_t, points_t, msk = image_t[sel], points_t[sel], msk[keep]

@@ -1,0 +1,337 @@
+"""The chunk codecs of shard format 2: point maps and images in fewer bytes than their raw files.
+
+Measured on 512x512 procedural samples (``pipelines/bench_convert.py``, docs/decisions.md): format 1 stored
+points as interleaved float16 + zstd (1.03 MB a sample) and the image as raw bytes + zstd (0.64 MB), 2.7x the
+raw PNGs. Both codecs here are lossless on what they are given (the float16 or float32 points, the uint8
+image); each is a zarr v3 array -> bytes codec, registered with zarr under its name so that zarr's own API
+reads the same stores, and decoded with plain numpy + numcodecs by ``datakit.shards``' direct reader.
+
+``datakit.pointmap`` (chunk (..., H, W, 3), float16 or float32). Per coordinate plane, the float bits are
+mapped to order-preserving integers (so values crossing zero stay close) and predicted:
+
+* z from its left neighbour (piecewise-smooth surfaces);
+* x from ``z * rx[column]`` and y from ``z * ry[row]``: for a pinhole camera x / z depends on the column only
+  and y / z on the row only, whatever the surface, so the prediction is right to a rounding step; the two
+  ratio vectors (least squares over the chunk's points) are stored in the chunk. Any other camera only makes
+  the residuals larger, never the result wrong: the decoder recomputes the same prediction bit for bit
+  (IEEE float32 multiply and round-to-nearest-even to float16 are exact operations).
+
+Residuals are zig-zag coded (small magnitude -> small unsigned) and compressed with Blosc-zstd: bit-shuffled
+for x and y (residuals of a rounding step: only the low bit planes carry anything), byte-shuffled for z.
+Measured: 111 kB against 1035 kB for format 1, 198 kB for plain delta + shuffle + zstd.
+
+``datakit.image`` (chunk (..., H, W, C), uint8): ``lossless`` = planar left-neighbour delta (wrapping uint8)
++ zstd level 1 (446 kB; zstd level 3: 460 kB, cv2 PNG: 476 kB, WebP lossless: 392 kB at 100x the encode time);
+``jpeg:Q`` = opt-in lossy JPEG at quality Q (87 kB at Q = 95).
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+POINTMAP_CODEC = "datakit.pointmap"
+IMAGE_CODEC = "datakit.image"
+_PM_MAGIC = b"DKP1"
+_IM_MAGIC = b"DKI1"
+_PM_HEADER = struct.Struct("<4sBxxxII")  # magic, itemsize, pad, H, W
+_IM_HEADER = struct.Struct("<4sBBxxIII")  # magic, mode (0 delta, 1 jpeg), quality, H, W, C
+RATIO_LIMIT = 1.0e4  # |x / z| beyond this (a grazing ray) is predicted as 0: keeps the prediction finite
+_UINT = {2: np.uint16, 4: np.uint32}
+_INT = {2: np.int16, 4: np.int32}
+_FLOAT = {2: np.float16, 4: np.float32}
+
+
+class ChunkDecodeError(ValueError):
+    """A stored chunk does not decode to what its header says (a damaged or foreign chunk)."""
+
+
+# --- integer helpers ---------------------------------------------------------------------------------------
+
+
+def _to_ordered(bits: np.ndarray) -> np.ndarray:
+    """Float bit patterns -> integers in the floats' order (negative floats have all bits flipped)."""
+    n = bits.dtype.type(bits.dtype.itemsize * 8 - 1)
+    sign = bits.dtype.type(1) << n
+    return bits ^ ((np.zeros_like(bits) - (bits >> n)) | sign)
+
+
+def _from_ordered(u: np.ndarray) -> np.ndarray:
+    n = u.dtype.type(u.dtype.itemsize * 8 - 1)
+    sign = u.dtype.type(1) << n
+    return u ^ (((u >> n) - u.dtype.type(1)) | sign)
+
+
+def _zigzag(r: np.ndarray) -> np.ndarray:
+    """Wrapping residual (unsigned) -> zig-zag (0, -1, 1, -2, ... -> 0, 1, 2, 3, ...)."""
+    s = r.view(_INT[r.dtype.itemsize])
+    n = r.dtype.itemsize * 8 - 1
+    return ((s << 1) ^ (s >> n)).view(r.dtype)
+
+
+def _unzigzag(z: np.ndarray) -> np.ndarray:
+    one = z.dtype.type(1)
+    return (z >> one) ^ (np.zeros_like(z) - (z & one))
+
+
+def _blosc(level: int, bit: bool):
+    from numcodecs import Blosc
+
+    return Blosc(cname="zstd", clevel=level, shuffle=Blosc.BITSHUFFLE if bit else Blosc.SHUFFLE, blocksize=0)
+
+
+# --- point maps --------------------------------------------------------------------------------------------
+
+
+def _ratios(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares x / z per column and y / z per row over the points with z != 0 (float32)."""
+    z64 = z.astype(np.float64)
+    zz = z64 * z64
+    rx = (x * z64).sum(0) / np.maximum(zz.sum(0), 1e-300)
+    ry = (y * z64).sum(1) / np.maximum(zz.sum(1), 1e-300)
+    out = []
+    for r in (rx, ry):
+        r = np.nan_to_num(r, nan=0.0, posinf=0.0, neginf=0.0)
+        out.append(np.where(np.abs(r) <= RATIO_LIMIT, r, 0.0).astype(np.float32))
+    return out[0], out[1]
+
+
+def _predict(z: np.ndarray, ratio: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """The ordered-integer prediction of x (ratio per column) or y (ratio per row, as a column vector)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        pred = (z.astype(np.float32) * ratio).astype(dtype)
+    return _to_ordered(pred.view(_UINT[dtype.itemsize]))
+
+
+def encode_points(chunk: np.ndarray, level: int = 3) -> bytes:
+    """One chunk of points (..., H, W, 3) -> bytes (see the module docstring)."""
+    dtype = np.dtype(chunk.dtype)
+    if dtype.kind != "f" or dtype.itemsize not in _UINT or chunk.ndim < 3 or chunk.shape[-1] != 3:
+        raise ValueError(f"{POINTMAP_CODEC}: needs (..., H, W, 3) float16/float32, got {chunk.shape} {dtype}")
+    h, w = chunk.shape[-3:-1]
+    if int(np.prod(chunk.shape[:-3], dtype=np.int64)) != 1:
+        raise ValueError(f"{POINTMAP_CODEC}: one point map per chunk, got shape {chunk.shape}")
+    planes = np.ascontiguousarray(chunk.reshape(h, w, 3).transpose(2, 0, 1)).astype(dtype.newbyteorder("="))
+    x, y, z = planes
+    rx, ry = _ratios(x.astype(np.float64), y.astype(np.float64), z)
+    u = _to_ordered(planes.view(_UINT[dtype.itemsize]))
+    dz = u[2].copy()
+    dz[:, 1:] -= u[2][:, :-1]
+    streams = [
+        _blosc(level, True).encode(_zigzag(u[0] - _predict(z, rx[None, :], dtype))),
+        _blosc(level, True).encode(_zigzag(u[1] - _predict(z, ry[:, None], dtype))),
+        _blosc(level, False).encode(_zigzag(dz)),
+    ]
+    parts = [
+        _PM_HEADER.pack(_PM_MAGIC, dtype.itemsize, h, w),
+        rx.astype("<f4").tobytes(),
+        ry.astype("<f4").tobytes(),
+    ]
+    for s in streams:
+        parts += [struct.pack("<I", len(s)), bytes(s)]
+    return b"".join(parts)
+
+
+def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+    """Inverse of ``encode_points``: bytes -> array of ``shape`` (..., H, W, 3) and ``dtype``."""
+    from numcodecs import Blosc
+
+    dtype = np.dtype(dtype)
+    buf = memoryview(buf)
+    try:
+        magic, itemsize, h, w = _PM_HEADER.unpack_from(buf, 0)
+    except struct.error as exc:
+        raise ChunkDecodeError(f"{POINTMAP_CODEC}: chunk of {len(buf)} bytes is too short") from exc
+    if magic != _PM_MAGIC or itemsize != dtype.itemsize or (h, w) != tuple(shape[-3:-1]):
+        raise ChunkDecodeError(
+            f"{POINTMAP_CODEC}: chunk header {magic!r} itemsize {itemsize} {h}x{w} does not match "
+            f"the array ({dtype}, {shape})"
+        )
+    pos = _PM_HEADER.size
+    rx = np.frombuffer(buf, "<f4", w, pos).astype(np.float32)
+    ry = np.frombuffer(buf, "<f4", h, pos + 4 * w).astype(np.float32)
+    pos += 4 * (w + h)
+    ut = _UINT[itemsize]
+    res = []
+    blosc = Blosc()
+    for _ in range(3):
+        (n,) = struct.unpack_from("<I", buf, pos)
+        pos += 4
+        raw = blosc.decode(buf[pos : pos + n])
+        pos += n
+        arr = np.frombuffer(raw, ut)
+        if arr.size != h * w:
+            raise ChunkDecodeError(
+                f"{POINTMAP_CODEC}: a plane decodes to {arr.size} values, expected {h * w}"
+            )
+        res.append(_unzigzag(arr.reshape(h, w)))
+    uz = np.cumsum(res[2], axis=1, dtype=ut)
+    fdt = np.dtype(_FLOAT[itemsize])
+    z = _from_ordered(uz).view(fdt)
+    x = _from_ordered(res[0] + _predict(z, rx[None, :], fdt)).view(fdt)
+    y = _from_ordered(res[1] + _predict(z, ry[:, None], fdt)).view(fdt)
+    out = np.stack([x, y, z], axis=-1)
+    return out.astype(dtype, copy=False).reshape(shape)
+
+
+# --- images ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ImageCodecSpec:
+    """``lossless`` (default) or ``jpeg:Q`` with 1 <= Q <= 100 (the ``--image-codec`` option)."""
+
+    mode: str = "lossless"
+    quality: int = 0
+
+    @classmethod
+    def parse(cls, text: str | ImageCodecSpec | None) -> ImageCodecSpec:
+        if text is None:
+            return cls()
+        if isinstance(text, ImageCodecSpec):
+            return text
+        t = str(text).strip().lower()
+        if t in ("", "lossless"):
+            return cls()
+        if t.startswith("jpeg:") or t == "jpeg":
+            q = t.split(":", 1)[1] if ":" in t else "95"
+            if not q.isdigit() or not 1 <= int(q) <= 100:
+                raise ValueError(f"image codec {text!r}: JPEG quality must be an integer 1..100")
+            return cls("jpeg", int(q))
+        raise ValueError(f"image codec {text!r}: allowed are 'lossless' (default) and 'jpeg:Q' (Q in 1..100)")
+
+    def __str__(self) -> str:
+        return "lossless" if self.mode == "lossless" else f"jpeg:{self.quality}"
+
+
+def encode_image(chunk: np.ndarray, spec: ImageCodecSpec = ImageCodecSpec()) -> bytes:
+    """One image chunk (..., H, W, C) uint8 -> bytes."""
+    if chunk.dtype != np.uint8 or chunk.ndim < 3:
+        raise ValueError(f"{IMAGE_CODEC}: needs (..., H, W, C) uint8, got {chunk.shape} {chunk.dtype}")
+    h, w, c = chunk.shape[-3:]
+    img = chunk.reshape(h, w, c)
+    if spec.mode == "jpeg":
+        import cv2
+
+        if c != 3:
+            raise ValueError(f"{IMAGE_CODEC}: JPEG needs 3 channels, got {c}")
+        ok, enc = cv2.imencode(
+            ".jpg", np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, spec.quality]
+        )
+        if not ok:
+            raise ValueError(f"{IMAGE_CODEC}: JPEG encoding failed")
+        return _IM_HEADER.pack(_IM_MAGIC, 1, spec.quality, h, w, c) + enc.tobytes()
+    from numcodecs import Zstd
+
+    planes = np.ascontiguousarray(img.transpose(2, 0, 1))
+    d = planes.copy()
+    d[..., 1:] -= planes[..., :-1]
+    return _IM_HEADER.pack(_IM_MAGIC, 0, 0, h, w, c) + bytes(Zstd(level=1).encode(d))
+
+
+def decode_image(buf: bytes | memoryview, shape: tuple[int, ...]) -> np.ndarray:
+    buf = memoryview(buf)
+    try:
+        magic, mode, _q, h, w, c = _IM_HEADER.unpack_from(buf, 0)
+    except struct.error as exc:
+        raise ChunkDecodeError(f"{IMAGE_CODEC}: chunk of {len(buf)} bytes is too short") from exc
+    if magic != _IM_MAGIC or (h, w, c) != tuple(shape[-3:]) or mode not in (0, 1):
+        raise ChunkDecodeError(
+            f"{IMAGE_CODEC}: chunk header {magic!r} {h}x{w}x{c} mode {mode} != array {shape}"
+        )
+    payload = buf[_IM_HEADER.size :]
+    if mode == 1:
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR)
+        if img is None or img.shape != (h, w, 3):
+            raise ChunkDecodeError(f"{IMAGE_CODEC}: JPEG chunk does not decode to {h}x{w}x3")
+        return np.ascontiguousarray(img[..., ::-1]).reshape(shape)
+    from numcodecs import Zstd
+
+    raw = np.frombuffer(Zstd().decode(payload), np.uint8)
+    if raw.size != h * w * c:
+        raise ChunkDecodeError(f"{IMAGE_CODEC}: chunk decodes to {raw.size} bytes, expected {h * w * c}")
+    planes = np.cumsum(raw.reshape(c, h, w), axis=2, dtype=np.uint8)
+    return np.ascontiguousarray(planes.transpose(1, 2, 0)).reshape(shape)
+
+
+# --- zarr v3 codecs ----------------------------------------------------------------------------------------
+
+
+def _zarr_codecs() -> tuple[type, type]:
+    """The zarr ArrayBytesCodec classes (built lazily: importing zarr starts nothing, but costs ~0.3 s)."""
+    global _CODECS
+    if _CODECS is not None:
+        return _CODECS
+    from zarr.abc.codec import ArrayBytesCodec
+    from zarr.core.common import parse_named_configuration
+
+    class _Base(ArrayBytesCodec):
+        name = ""
+        is_fixed_size = False
+
+        def __init__(self, **config: Any) -> None:
+            object.__setattr__(self, "config", dict(config))
+
+        @classmethod
+        def from_dict(cls, data):
+            _, cfg = parse_named_configuration(data, cls.name, require_configuration=False)
+            return cls(**(cfg or {}))
+
+        def to_dict(self):
+            return {"name": self.name, "configuration": dict(self.config)}
+
+        def __eq__(self, other) -> bool:
+            return type(self) is type(other) and self.config == other.config
+
+        def __hash__(self) -> int:
+            return hash((self.name, tuple(sorted(self.config.items()))))
+
+        def compute_encoded_size(self, input_byte_length, _chunk_spec):
+            raise NotImplementedError(f"{self.name} is variable-size")
+
+        async def _decode_single(self, chunk_bytes, chunk_spec):
+            arr = self._decode(chunk_bytes.as_numpy_array().tobytes(), chunk_spec)
+            return chunk_spec.prototype.nd_buffer.from_ndarray_like(arr)
+
+        async def _encode_single(self, chunk_array, chunk_spec):
+            data = self._encode(chunk_array.as_ndarray_like())
+            return chunk_spec.prototype.buffer.from_bytes(data)
+
+    class PointMapCodec(_Base):
+        name = POINTMAP_CODEC
+
+        def _encode(self, arr):
+            return encode_points(np.asarray(arr), int(self.config.get("level", 3)))
+
+        def _decode(self, data, spec):
+            return decode_points(data, spec.shape, spec.dtype.to_native_dtype())
+
+    class ImageCodec(_Base):
+        name = IMAGE_CODEC
+
+        def _encode(self, arr):
+            return encode_image(np.asarray(arr), ImageCodecSpec.parse(self.config.get("mode", "lossless")))
+
+        def _decode(self, data, spec):
+            return decode_image(data, spec.shape)
+
+    from zarr.registry import register_codec
+
+    register_codec(POINTMAP_CODEC, PointMapCodec)
+    register_codec(IMAGE_CODEC, ImageCodec)
+    _CODECS = (PointMapCodec, ImageCodec)
+    return _CODECS
+
+
+_CODECS: tuple[type, type] | None = None
+
+
+def zarr_codecs(points_level: int = 3, image: ImageCodecSpec = ImageCodecSpec()) -> tuple[Any, Any]:
+    """Registered codec instances (points, image) for ``create_array(serializer=...)``."""
+    pm, im = _zarr_codecs()
+    return pm(level=points_level), im(mode=str(image))
