@@ -9,7 +9,7 @@ from datakit.convert import ConvertConfig, convert
 from datakit.manifest import read_failures
 from datakit.sources import get_source
 from datakit.sources.mvs_synth import MVSSynthSource
-from tests.fixtures.mvs_synth import INTRINSICS, H, W, write_mvs_synth
+from tests.fixtures.mvs_synth import INTRINSICS, H, W, write_broken_gtav540, write_mvs_synth
 
 # float32 depth (relative rounding 6e-8) through exact rays: 1e-6 of the norm; a half-pixel shift of the
 # principal point moves points by 0.5 / 22 ~ 2.3e-2 of z.
@@ -78,7 +78,8 @@ def test_wrong_conventions_exceed_tolerance(tree):
     root, expected = tree
     ref = MVSSynthSource(root).discover().refs[1]
     exp = expected[ref.id]
-    assert rel_err(MVSSynthSource(root, pixel_convention="int-centre").load(ref), exp) > 1e4 * REL_TOL
+    wrong = MVSSynthSource(root, pixel_convention="corner", k_check="off").load(ref)
+    assert rel_err(wrong, exp) > 1e4 * REL_TOL
     # decoding this planar z as ray distance would be wrong by up to ~35% at the corners
     from datakit.geometry import backproject
 
@@ -120,3 +121,54 @@ def test_corrupt_pose_lands_in_failures(tmp_path):
     exp = expected["GTAV_720/0000/cam0/0000"]
     np.testing.assert_array_equal(s.sky, exp.sky)
     assert rel_err(s, exp) < 1e-3  # shards store float16 points (2^-11 relative)
+
+
+@pytest.mark.parametrize("width", [960, 810])
+def test_old_gtav540_intrinsics_fail_by_default_and_are_corrected_on_request(tmp_path, width):
+    raw = tmp_path / "raw"
+    sid, exp, pose = write_broken_gtav540(raw, width)
+    report = convert(
+        ConvertConfig(source="mvs_synth", src=raw, out=tmp_path / "a", use_ray=False, progress=False)
+    )
+    assert (report.converted, report.failed) == (0, 1)
+    (failure,) = read_failures(tmp_path / "a")
+    reason = failure["reason"]
+    assert f"poses/0000.json: intrinsics do not fit the {width}x540 image" in reason
+    assert "k_check=correct_gtav540" in reason
+    assert ("c_x=" in reason) == (width == 960) and ("f_x/f_y=" in reason) == (width == 810)
+    src = MVSSynthSource(raw, k_check="correct_gtav540")
+    (ref,) = src.discover().refs
+    s = src.load(ref)
+    assert (
+        ref.id == sid and s.meta["intrinsics_corrected"] and s.meta["counters"] == {"k_corrected_gtav540": 1}
+    )
+    np.testing.assert_allclose(s.intrinsics, exp.k, rtol=1e-6)
+    assert rel_err(s, exp) < REL_TOL
+    trusted = MVSSynthSource(raw, k_check="off").load(
+        ref
+    )  # the stored numbers taken as they are: wrong points
+    assert rel_err(trusted, exp) > 0.05
+
+
+def test_intrinsics_check_tolerance_and_refused_correction(tmp_path):
+    root, _ = tmp_path, write_mvs_synth(tmp_path)
+    ref = MVSSynthSource(root).discover().refs[1]  # frame 0001: 0.75% / 1.4% off, inside the 2% defaults
+    MVSSynthSource(root).load(ref)
+    with pytest.raises(
+        ValueError, match="c_x=19.2 is -0.3 px from the centre 19.5; c_y=11.7 .*pose file belongs"
+    ):
+        MVSSynthSource(root, k_centre_tol=0.005).load(ref)
+    with pytest.raises(ValueError, match="f_x/f_y=0.9859"):
+        MVSSynthSource(root, k_aspect_tol=0.01).load(ref)
+    # a K the GTAV_540 correction cannot explain stays a failure even with the option
+    raw = tmp_path / "b"
+    write_broken_gtav540(raw, 960)
+    pose = raw / "GTAV_540/0000/poses/0000.json"
+    from datakit.codecs import read_json, write_json
+
+    numbers = read_json(pose)
+    numbers["c_y"] = 200.0
+    write_json(pose, numbers)
+    (ref,) = MVSSynthSource(raw).discover().refs
+    with pytest.raises(ValueError, match="with the GTAV_540 correction still: c_y=200"):
+        MVSSynthSource(raw, k_check="correct_gtav540").load(ref)
