@@ -172,7 +172,55 @@ class LocalStore:
 def open_store(root: str | os.PathLike) -> Store:
     """The store for a local directory or an object-store URL (``s3://bucket/prefix``)."""
     root = str(root)
+    if root.startswith("file://"):
+        return LocalStore(root[len("file://") :])
     if not is_url(root):
         return LocalStore(root)
     scheme = root.split("://", 1)[0]
-    raise StoreError(f"{root}: object stores ({scheme}://) are not supported yet")
+    if scheme in ("s3", "s3a"):
+        from datakit.s3store import S3Store
+
+        return S3Store(root)
+    raise StoreError(f"{root}: unsupported storage scheme {scheme}:// (datakit reads local paths and s3://)")
+
+
+def split_location(location: str | os.PathLike) -> tuple[Store, str]:
+    """(the store of a file's folder, the file's key): ``s3://b/p/manifest.parquet`` -> (S3 ``s3://b/p``,
+    ``manifest.parquet``). How manifests, mixtures and provenance files are read and written by location."""
+    loc = str(location)
+    if is_url(loc):
+        head, _, name = loc.rstrip("/").rpartition("/")
+        if "://" not in head or head.endswith("://") or not name:
+            raise ValueError(f"{loc}: expected a URL of a file inside a bucket (scheme://bucket/key)")
+        return open_store(head), name
+    p = Path(loc)
+    return LocalStore(p.parent), p.name
+
+
+def join_location(root: str | os.PathLike, rel: str) -> str:
+    """``root`` (a folder or a URL) joined with the relative key ``rel``, as a location string."""
+    root = str(root)
+    if is_url(root):
+        return root.rstrip("/") + "/" + check_key(rel)
+    return str(Path(root) / check_key(rel))
+
+
+def publish_shard(store: Store, local_dir: str | os.PathLike, key_prefix: str, threads: int = 8) -> list[str]:
+    """Upload every file under ``local_dir`` to ``key_prefix/<relative path>`` (in parallel); return the keys.
+
+    The publish step of a shard on a store without rename: the caller writes the shard's commit object
+    (the conversion's part record) only after this returns, and readers only follow committed shards, so
+    a crash mid-upload leaves orphan objects that the rerun overwrites, never a half-visible shard.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    base = Path(local_dir)
+    files = sorted(p for p in base.rglob("*") if p.is_file())
+    keys = [f"{key_prefix.rstrip('/')}/{p.relative_to(base).as_posix()}" for p in files]
+    if isinstance(store, LocalStore):
+        for p, k in zip(files, keys):
+            store.write_bytes(k, p.read_bytes())
+        return keys
+    with ThreadPoolExecutor(max(1, min(threads, len(files)))) as pool:
+        list(pool.map(lambda pk: store.write_bytes(pk[1], pk[0].read_bytes()), zip(files, keys)))
+    return keys

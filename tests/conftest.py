@@ -15,3 +15,25 @@ def ray_session():
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """One real S3-protocol server (moto's standalone server, a subprocess) on 127.0.0.1 for the session.
+
+    Tests that use it get the standard AWS_* environment through ``s3_env`` (function scope, restored after).
+    """
+    pytest.importorskip("moto.server")
+    from tests.s3server import S3Server
+
+    server = S3Server(bucket="datakit-test").start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def s3_env(s3_server, monkeypatch):
+    """The S3 server's standard environment for one test; returns the server (bucket: ``server.bucket``)."""
+    for key, value in s3_server.env().items():
+        monkeypatch.setenv(key, value)
+    return s3_server

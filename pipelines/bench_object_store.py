@@ -1,0 +1,117 @@
+"""Which S3 client datakit uses: obstore against fsspec + s3fs, measured side by side in one run.
+
+Against the local moto server (``tests/s3server.py``, started here), for each client: the median latency
+of one ranged GET of a sample-sized range (what the loader does per array), the throughput of ranged GETs
+issued by a pool of threads (what read-ahead does), and the same from a forked child process (a DataLoader
+worker), where a client must be re-created after the fork. The server is local, so these figures measure
+the client's own overhead per request, which is what separates the two (network latency adds equally to
+both). Usage: ``python -m pipelines.bench_object_store [--size-kb 200] [--requests 200]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import queue
+import statistics
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+
+def _obstore_reader(endpoint: str, bucket: str):
+    from obstore import get_range
+    from obstore.store import S3Store
+
+    store = S3Store(bucket, endpoint=endpoint, client_options={"allow_http": True})
+    return lambda key, start, n: bytes(get_range(store, key, start=start, length=n))
+
+
+def _s3fs_reader(endpoint: str, bucket: str):
+    import s3fs
+
+    fs = s3fs.S3FileSystem(endpoint_url=endpoint, skip_instance_cache=True)
+    return lambda key, start, n: fs.cat_file(f"{bucket}/{key}", start=start, end=start + n)
+
+
+CLIENTS = {"obstore": _obstore_reader, "s3fs": _s3fs_reader}
+
+
+def measure(client: str, endpoint: str, bucket: str, key: str, obj_size: int, n: int, size: int) -> dict:
+    read = CLIENTS[client](endpoint, bucket)
+    rng = np.random.default_rng(0)
+    starts = rng.integers(0, obj_size - size, n).tolist()
+    read(key, 0, size)  # connect
+    lat = []
+    for s in starts[: n // 2]:
+        t = time.perf_counter()
+        data = read(key, s, size)
+        lat.append(time.perf_counter() - t)
+        assert len(data) == size
+    t = time.perf_counter()
+    with ThreadPoolExecutor(8) as pool:
+        total = sum(len(b) for b in pool.map(lambda s: read(key, s, size), starts))
+    dt = time.perf_counter() - t
+    return {"latency_ms": 1e3 * statistics.median(lat), "req_s": n / dt, "MB_s": total / dt / 1e6}
+
+
+def _child(q, *args) -> None:
+    try:
+        q.put(measure(*args))
+    except Exception as exc:  # noqa: BLE001 - reported by the parent
+        q.put({"error": f"{type(exc).__name__}: {exc}"})
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--size-kb", type=int, default=200, help="bytes per ranged GET (a compressed 512 array)")
+    ap.add_argument("--requests", type=int, default=200)
+    ap.add_argument("--child-timeout", type=float, default=30.0)
+    args = ap.parse_args(argv)
+
+    from tests.s3server import S3Server
+
+    with S3Server(bucket="bench") as server:
+        os.environ.update(server.env())
+        obj_size = 16 * 2**20
+        server.client().put_object(Bucket="bench", Key="blob", Body=os.urandom(obj_size))
+        size = args.size_kb * 1024
+        print(f"ranged GETs of {args.size_kb} KiB from a {obj_size >> 20} MiB object, moto on 127.0.0.1")
+        print(f"{'client':<8} {'process':<12} {'median ms':>10} {'req/s (8 thr)':>14} {'MB/s':>8}")
+        results = {}
+        ctx = mp.get_context("fork")
+        for client in CLIENTS:
+            for where in ("main", "forked child"):
+                a = (client, server.endpoint, "bench", "blob", obj_size, args.requests, size)
+                if where == "main":
+                    r = measure(*a)
+                else:
+                    q = ctx.Queue()
+                    p = ctx.Process(target=_child, args=(q, *a))
+                    p.start()
+                    try:
+                        r = q.get(timeout=args.child_timeout)
+                    except queue.Empty:
+                        r = {"error": f"no answer in {args.child_timeout:.0f} s (hung after fork)"}
+                        p.kill()
+                    p.join()
+                results[(client, where)] = r
+                if "error" in r:
+                    print(f"{client:<8} {where:<12} ERROR {r['error']}")
+                else:
+                    print(
+                        f"{client:<8} {where:<12} {r['latency_ms']:>10.2f} {r['req_s']:>14.0f} {r['MB_s']:>8.0f}"
+                    )
+        for where in ("main", "forked child"):
+            a, b = results[("obstore", where)], results[("s3fs", where)]
+            if "error" not in a and "error" not in b:
+                print(
+                    f"obstore / s3fs ({where}): latency {a['latency_ms'] / b['latency_ms']:.2f}x, "
+                    f"throughput {a['req_s'] / b['req_s']:.2f}x"
+                )
+
+
+if __name__ == "__main__":
+    main()
