@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.codecs import write_mat_v5
+from datakit.codecs import CodecError, write_mat_v5
 from datakit.convert import ConvertConfig, convert
 from datakit.manifest import read_failures
 from datakit.sources import get_source
@@ -52,9 +52,9 @@ def test_points_sky_and_intrinsics_match(tree):
     for ref in src.discover().refs:
         exp = expected[ref.id]
         s = src.load(ref)
-        np.testing.assert_array_equal(s.sky, exp.sky)
+        assert not s.sky.any()  # default: non-finite depth is invalid, as in CUT3R's loader
         np.testing.assert_array_equal(s.valid, exp.valid)
-        assert exp.sky.any() and (~exp.valid & ~exp.sky).sum() == 1  # sky present, one hole
+        assert exp.sky.any() and (~exp.valid & ~exp.sky).sum() == 1  # inf present, one hole
         assert rel_err(s, exp) < REL_TOL, ref.id
         np.testing.assert_allclose(s.intrinsics, exp.k, atol=1e-6)
 
@@ -111,10 +111,11 @@ def test_nonfinite_sky_option(tree):
     root, expected = tree
     ref = EdenSource(root).discover().refs[0]
     exp = expected[ref.id]
-    s = EdenSource(root, nonfinite_is_sky=False).load(ref)
-    assert not s.sky.any()
+    s = EdenSource(root, nonfinite_is_sky=True).load(ref)
+    np.testing.assert_array_equal(s.sky, exp.sky)
     np.testing.assert_array_equal(s.valid, exp.valid)
-    far = EdenSource(root, sky_min_depth=10.0).load(ref)
+    assert EdenSource.Options().nonfinite_is_sky is False
+    far = EdenSource(root, nonfinite_is_sky=True, sky_min_depth=10.0).load(ref)
     z = exp.depth
     np.testing.assert_array_equal(far.sky, exp.sky | (np.isfinite(z) & (z >= 10.0)))
     assert not (far.valid & far.sky).any()
@@ -147,3 +148,13 @@ def test_missing_files_and_bad_shapes_raise(tmp_path):
     write_mat_v5(tmp_path / "Depth" / "s" / "clear" / "0000_L.mat", {"Other": np.ones((H, W))})
     with pytest.raises(ValueError, match="Depth"):
         src.read_depth(tmp_path / "Depth" / "s" / "clear" / "0000_L.mat")
+
+
+def test_depth_contract_refuses_implausible_metric_depth(tree):
+    root, expected = tree
+    ref = EdenSource(root).discover().refs[0]
+    with pytest.raises(CodecError, match="EDEN depth .*outside the plausible 0.001..100000") as e:
+        EdenSource(root, depth_scale=1e5).load(ref)  # a wrong scale makes kilometre-scale gardens
+    assert ref.file("depth") in str(e.value)
+    with pytest.raises(CodecError, match="outside the plausible"):
+        EdenSource(root, depth_scale=1e-5).load(ref)  # values below 1 mm

@@ -22,9 +22,18 @@ cy = H/2 (the only K shape seen in a third-party loader: [[640, 0, 320], [0, 640
 centred render camera; "int-centre" and MATLAB's "one-based" are available. The world/pose axes (``RT_L``,
 UNVERIFIED) do not matter: points are built in the camera frame from K, hence in OpenCV axes by construction.
 
-Sky: EDEN ships semantic maps but their ids are unknown; the fallback is used: non-finite depth (NaN / inf, which
-CUT3R's loader has to clean) is sky (``nonfinite_is_sky``), optionally also depth >= ``sky_min_depth`` (a renderer
-far value). depth <= 0 is invalid.
+Sky: EDEN ships semantic maps but their ids are unknown, and no source says how EDEN stores sky depth. The one
+public loader (CUT3R ``eden.py``) turns NaN / +-inf into 0, i.e. **invalid**; that is the default
+(``nonfinite_is_sky`` = False, changed from True in version 2). ``nonfinite_is_sky`` = True makes them sky,
+optionally also depth >= ``sky_min_depth`` (a renderer far value). depth <= 0 is invalid. Evidence that would
+change the default: EDEN's own code or documentation saying sky is rendered at infinity, or a check on real
+frames that the non-finite pixels are exactly the semantic map's sky class (once its ids are known) -- then
+sky, not invalid, is what those pixels are.
+
+Depth contract: EDEN's dtype is undocumented, so any numeric array is accepted, but the metric depth (after
+``depth_scale``) is checked against ``DEPTH_SPEC`` (finite values 0 or 1 mm .. 10^5 m; NaN and +-inf allowed,
+their meaning is the sky rule above): a wrong ``depth_scale`` or a corrupt file fails the frame with the values
+found instead of converting.
 
 Sources: CUT3R/CUT3R ``datasets_preprocess/preprocess_eden.py``, ``src/dust3r/datasets/eden.py``, ``docs/preprocess.md``;
 a third-party ``EdenDataset`` loader (L/R pairs in RGB, ``RT_L`` poses, "Eden has depth in m").
@@ -40,14 +49,24 @@ from typing import Literal
 
 import numpy as np
 
+from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_mat, read_png_rgb
 from datakit.geometry import DepthKind, backproject, to_corner_intrinsics
 from datakit.schema import Sample
 from datakit.sources import register
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import NON_NEGATIVE, POSITIVE, Discovery, SampleRef, Source
 
 _DEPTH_RE = re.compile(r"^(.+)_([LR])\.mat$")
 CAMERA_NAMES = {"L": "left", "R": "right"}
+DEPTH_SPEC = ArraySpec(
+    "EDEN depth (metres, after depth_scale)",
+    kinds="f",
+    finite_range=(1e-3, 1e5),
+    nan_ok=True,
+    posinf_ok=True,
+    neginf_ok=True,
+    doc="MAT variable Depth, channel 0, metric planar depth (CUT3R)",
+)
 
 
 @dataclass
@@ -64,9 +83,14 @@ class EdenOptions:
     right_k_fallback_left: bool = True  # use the left K when the right one is absent (counted: k_right_from_left)
     k_layout: Literal["auto", "standard", "transposed"] = "auto"  # auto: fix a MATLAB-style transposed K ([fx 0 0; s fy 0; cx cy 1])
     pixel_convention: Literal["corner", "int-centre", "one-based"] = "corner"  # of K's cx, cy (UNVERIFIED; corner + cx = W/2 = centred camera)
-    nonfinite_is_sky: bool = True  # NaN / inf depth is sky (UNVERIFIED fallback: the semantic ids are unknown); False = invalid
+    nonfinite_is_sky: bool = False  # NaN / inf depth is sky (True) or invalid (False: what the one public loader, CUT3R, does; UNVERIFIED)
     sky_min_depth: float | None = None  # also sky: depth (after depth_scale) >= this (a renderer far value); None = off
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "depth_channel": NON_NEGATIVE,
+        "depth_scale": POSITIVE,
+        "sky_min_depth": POSITIVE,
+    }
 
 
 def k_to_corner(k: np.ndarray, convention: str) -> np.ndarray:
@@ -95,13 +119,13 @@ def standard_k(k: np.ndarray, layout: str, where: str) -> np.ndarray:
 @register
 class EdenSource(Source):
     name = "eden"
-    version = "1"
+    version = "2"  # 2: non-finite depth invalid by default
     description = "EDEN synthetic gardens: MATLAB .mat (v5 or v7.3) depth 'Depth' and K 'K_L'/'K_R', left and right cameras"
     layout = """<src>/RGB/<scene>/<mode>/<basename>_{L,R}.png
 <src>/Depth/<scene>/<mode>/<basename>_{L,R}.mat        variable Depth (H, W, C), channel 0 = depth
 <src>/cam_matrix/<scene>/<mode>/<basename>.mat         variables K_L (and K_R)
 mode in clear, cloudy, overcast, sunset, twilight; every Depth file is a sample (camera from _L / _R)"""
-    sky_rule = "non-finite depth (NaN/inf) is sky (fallback: semantic ids unknown); depth <= 0 is invalid"
+    sky_rule = "none by default: non-finite depth (NaN/inf) is invalid as in CUT3R (option nonfinite_is_sky); depth <= 0 is invalid"
     Options = EdenOptions
 
     def discover(self) -> Discovery:
@@ -175,7 +199,7 @@ mode in clear, cloudy, overcast, sunset, twilight; every Depth file is a sample 
     def load(self, ref: SampleRef) -> Sample:
         opts = self.options
         depth_path, rgb_path, cam_path = (self.path(ref.file(r)) for r in ("depth", "rgb", "cam"))
-        depth = self.read_depth(depth_path) * opts.depth_scale
+        depth = DEPTH_SPEC.check(depth_path, self.read_depth(depth_path) * opts.depth_scale)
         image = read_png_rgb(rgb_path)
         if image.shape[:2] != depth.shape:
             raise ValueError(
