@@ -49,6 +49,8 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         limit=args.limit,
         use_ray=not args.no_ray,
         progress=not args.quiet,
+        points_dtype=args.points_dtype,
+        image_codec=args.image_codec,
     )
     report = convert(cfg)
     print(report.summary())
@@ -173,6 +175,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--limit", type=int, default=None, help="convert only the first N discovered samples")
     c.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="converter option")
     c.add_argument("--no-ray", action="store_true", help="run in this process (debugging)")
+    c.add_argument(
+        "--points-dtype",
+        choices=("float16", "float32"),
+        default=None,
+        help="stored point dtype (default: the converter's; float32 for the evaluation benchmarks)",
+    )
+    c.add_argument(
+        "--image-codec", default="lossless", help="lossless (default) or jpeg:Q, an opt-in lossy image"
+    )
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=_cmd_convert)
 

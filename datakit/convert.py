@@ -20,7 +20,7 @@ import sys
 import time
 import traceback
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +45,8 @@ class ConvertConfig:
     limit: int | None = None  # convert only the first N discovered samples
     use_ray: bool = True
     progress: bool = True
+    points_dtype: str | None = None  # float16 | float32; None = the converter's default (benchmarks: float32)
+    image_codec: str = "lossless"  # or "jpeg:Q" (opt-in lossy); recorded in the manifest metadata
 
 
 @dataclass
@@ -77,6 +79,8 @@ class ConversionReport:
 class ShardPlan:
     name: str
     refs: tuple[SampleRef, ...]
+    points_dtype: str = "float16"  # how the shard stores its samples (datakit.shards.write_shard)
+    image_codec: str = "lossless"
 
 
 def build_options(source_cls: type[Source], options: Any) -> Any:
@@ -103,12 +107,25 @@ def plan_shards(refs: list[SampleRef], shard_size: int) -> list[ShardPlan]:
     return plans
 
 
+def shard_storage(cfg: ConvertConfig, source: Source) -> dict[str, str]:
+    """How the shards store samples (validated before any work starts): recorded in the manifest metadata."""
+    from datakit.shard_codecs import ImageCodecSpec
+    from datakit.shards import SHARD_FORMAT_VERSION, check_points_dtype
+
+    dtype = cfg.points_dtype or getattr(source, "points_dtype", "float16")
+    return {
+        "points_dtype": check_points_dtype(dtype),
+        "image_codec": str(ImageCodecSpec.parse(cfg.image_codec)),
+        "shard_format_version": str(SHARD_FORMAT_VERSION),
+    }
+
+
 def _fingerprint(source: Source, plans: list[ShardPlan]) -> str:
     h = hashlib.sha256()
     h.update(f"{source.name}:{source.version}:".encode())
     h.update(json.dumps(source.options_dict(), sort_keys=True, default=str).encode())
     for p in plans:
-        h.update(p.name.encode())
+        h.update(f"{p.name}:{p.points_dtype}:{p.image_codec}".encode())
         for r in p.refs:
             h.update(r.id.encode())
     return h.hexdigest()
@@ -131,7 +148,9 @@ def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
             failures.append({"id": f"{source.name}/{ref.id}", "source": ref.source, "reason": _reason(exc)})
     rows: list[dict] = []
     if samples:
-        stored = write_shard(out, plan.name, samples)
+        stored = write_shard(
+            out, plan.name, samples, points_dtype=plan.points_dtype, image_codec=plan.image_codec
+        )
         rows = [mf.manifest_row(s, st) for s, st in zip(samples, stored, strict=True)]
     part = {"shard": plan.name, "rows": rows, "failures": failures, "counters": dict(counters)}
     _atomic_write_json(out / PARTS_DIR / f"{plan.name}.json", part)
@@ -221,6 +240,8 @@ def convert(cfg: ConvertConfig) -> ConversionReport:
         dup = [i for i, c in Counter(ids).items() if c > 1][:5]
         raise RuntimeError(f"{source.name}: discovery returned duplicate sample ids, e.g. {dup}")
     plans = plan_shards(refs, cfg.shard_size)
+    storage = shard_storage(cfg, source)
+    plans = [replace(p, points_dtype=storage["points_dtype"], image_codec=storage["image_codec"]) for p in plans]
     fingerprint = _fingerprint(source, plans)
 
     plan_path = out / PLAN_FILE
@@ -267,7 +288,7 @@ def convert(cfg: ConvertConfig) -> ConversionReport:
     for p in plans:
         counters.update(parts[p.name].get("counters", {}))
     excluded = [{"path": e.path, "reason": e.reason} for e in discovery.excluded]
-    mf.write_manifest(out, rows, source.name, source.version)
+    mf.write_manifest(out, rows, source.name, source.version, storage=storage)
     mf.write_failures(out, failures)
     mf.write_excluded(out, excluded)
 
@@ -303,7 +324,8 @@ def convert(cfg: ConvertConfig) -> ConversionReport:
             },
             "counters": report.counters,
             "shards": len(plans),
-            "points_dtype_note": "float16 unless a coordinate exceeds 65000 m (then float32); rel. error <= 2^-11",
+            "storage": storage,
+            "points_dtype_note": "float16: rel. error <= 2^-11 (float32 where a coordinate exceeds 65000 m)",
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "seconds": round(report.seconds, 3),
             "python": sys.version.split()[0],

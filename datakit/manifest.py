@@ -114,7 +114,14 @@ def _atomic_write_table(table: pa.Table, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def write_manifest(out: str | Path, rows: list[dict], dataset: str, converter_version: str) -> Path:
+def write_manifest(
+    out: str | Path,
+    rows: list[dict],
+    dataset: str,
+    converter_version: str,
+    storage: dict[str, str] | None = None,
+) -> Path:
+    """``storage``: how the shards store samples (points_dtype, image_codec, shard_format_version)."""
     out = Path(out)
     meta = {
         b"dataset": dataset.encode(),
@@ -122,6 +129,7 @@ def write_manifest(out: str | Path, rows: list[dict], dataset: str, converter_ve
         b"manifest_format_version": MANIFEST_FORMAT_VERSION.encode(),
         b"points_dtype": POINTS_DTYPE.encode(),
     }
+    meta.update({k.encode(): str(v).encode() for k, v in (storage or {}).items()})
     table = pa.Table.from_pylist(rows, schema=MANIFEST_SCHEMA).replace_schema_metadata(meta)
     path = out / MANIFEST_FILE
     _atomic_write_table(table, path)

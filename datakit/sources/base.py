@@ -85,6 +85,7 @@ class Source(ABC):
     layout: ClassVar[str] = ""  # the raw layout expected under --src, as shown by `datakit sources`
     sky_rule: ClassVar[str] = ""
     version: ClassVar[str] = "1"  # bump when the conversion changes its output
+    points_dtype: ClassVar[str] = "float16"  # stored point dtype unless --points-dtype says otherwise
     Options: ClassVar[type] = NoOptions
 
     def __init__(self, root: str | Path, options: Any = None, **overrides: Any) -> None:

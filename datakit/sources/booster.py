@@ -102,6 +102,7 @@ def read_calib_xml(path: str, k_key: str) -> tuple[np.ndarray, float, str]:
 @register
 class BoosterSource(Source):
     name = "booster"
+    points_dtype = "float32"  # benchmark ground truth: float16 would lose more than the source's precision
     version = "1"
     description = (
         "Booster train/balanced (non-Lambertian indoor stereo, ~4112x3008): GT disparity -> depth, mask_00"

@@ -67,6 +67,7 @@ class DiodeOptions:
 @register
 class DiodeSource(Source):
     name = "diode"
+    points_dtype = "float32"  # benchmark ground truth: float16 would lose more than the source's precision
     version = "1"
     description = (
         "DIODE val (325 indoor + 446 outdoor, 1024x768): laser depth .npy + validity mask, 0.6..350 m"

@@ -196,6 +196,7 @@ def read_depth_raw(path: Path, height: int, width: int) -> np.ndarray:
 @register
 class Eth3dSource(Source):
     name = "eth3d"
+    points_dtype = "float32"  # benchmark ground truth: float16 would lose more than the source's precision
     version = "1"
     description = (
         "ETH3D high-res multi-view training DSLR images (454, 13 scenes): laser depth, COLMAP cameras"

@@ -85,6 +85,7 @@ def read_intrinsics_txt(path: str) -> np.ndarray:
 @register
 class HammerSource(Source):
     name = "hammer"
+    points_dtype = "float32"  # benchmark ground truth: float16 would lose more than the source's precision
     version = "1"
     description = (
         "HAMMER test scenes 12-14: polarization-camera RGB + rendered GT depth (uint16 mm), sharp boundaries"

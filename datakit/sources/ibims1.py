@@ -86,6 +86,7 @@ def _binary_mask(path: Path) -> np.ndarray:
 @register
 class Ibims1Source(Source):
     name = "ibims1"
+    points_dtype = "float32"  # benchmark ground truth: float16 would lose more than the source's precision
     version = "1"
     description = (
         "iBims-1 (100 indoor images, dense laser GT, uint16*50/65535 m) with invalid + transparent masks"

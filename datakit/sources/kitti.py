@@ -117,6 +117,7 @@ def projection_k(calib_path: Path, camera: str) -> np.ndarray:
 @register
 class KittiSource(Source):
     name = "kitti"
+    points_dtype = "float32"  # benchmark ground truth: float16 would lose more than the source's precision
     version = "1"
     description = (
         "KITTI Eigen test split, 652 frames with annotated depth (uint16/256 m), KB crop + Eigen mask"

@@ -109,6 +109,7 @@ def _open_mat(path: Path) -> h5py.File:
 @register
 class NYUv2Source(Source):
     name = "nyuv2"
+    points_dtype = "float32"  # benchmark ground truth: float16 would lose more than the source's precision
     version = "1"
     description = (
         "NYU Depth V2 labeled test set (654, Eigen split): Kinect raw or filled depth, Eigen-crop mask"
