@@ -13,6 +13,7 @@ from tests.fixtures.nyuv2 import (
     HOLE,
     K_CORNER,
     options,
+    write_nyuv2_bts,
     write_nyuv2_mat,
     write_nyuv2_png,
     write_split,
@@ -21,6 +22,7 @@ from tests.fixtures.nyuv2 import (
 # .mat: float32 metres -> |dP| <= 2^-24 * 6 m * |ray| ~ 5e-7 m. PNG: mm rounding -> |dz| <= 5e-4 m, |ray| <= 1.26.
 TOL_MAT = 1e-5
 TOL_PNG = 6.5e-4
+TOL_BTS = 1.3e-3  # BTS truncates to whole mm: |dz| < 1e-3 m, |ray| <= 1.26
 
 
 def _src(root, split, **kw):
@@ -144,3 +146,62 @@ def test_failures_land_in_failures_parquet(tmp_path):
     assert set(failures) == {"nyuv2/kitchen_0004/rgb/0002", "nyuv2/office_0005/rgb/0004"}
     assert "depth_0002.png" in failures["nyuv2/kitchen_0004/rgb/0002"]["reason"]
     assert "rgb_0004.png" in failures["nyuv2/office_0005/rgb/0004"]["reason"]
+
+
+@pytest.mark.parametrize("base", ["official_splits/test", "."])
+def test_bts_layout_zero_based_names_and_mm_depth(tmp_path, base):
+    info = write_nyuv2_bts(tmp_path, listed=(1, 2, 4), missing=(4,), base=base)
+    src = _src(tmp_path, info["split"])  # auto-detected; Marigold's list, one-based
+    refs = src.discover().refs
+    assert [r.id for r in refs] == ["kitchen_0004/rgb/0001", "kitchen_0004/rgb/0002", "office_0005/rgb/0004"]
+    prefix = "" if base == "." else f"{base}/"
+    assert refs[0].files == (
+        ("rgb", f"{prefix}kitchen/rgb_00000.jpg"),
+        ("depth", f"{prefix}kitchen/sync_depth_00000.png"),
+    )
+    for ref in refs[:2]:
+        exp = info["expected"][int(ref.get("index"))]
+        s = src.load(ref)
+        assert np.array_equal(s.valid, _expected_valid(exp.raw_m)), ref.id
+        assert _err(s, exp) <= TOL_BTS, ref.id
+        assert (
+            _err(_src(tmp_path, info["split"], png_depth_scale=2e-4).load(ref), exp) > 0.5
+        )  # TUM-style 1/5000 m units
+    with pytest.raises(ValueError, match="office/rgb_00003.jpg: file not found"):
+        src.load(refs[2])  # listed, not on disk: a failure naming the expected file
+    # BTS's own list format gives the same images (scene = the scene-type folder)
+    bts = _src(tmp_path, info["bts_split"])
+    assert [r.id for r in bts.discover().refs] == ["kitchen/rgb/0001", "kitchen/rgb/0002", "office/rgb/0004"]
+    np.testing.assert_array_equal(bts.load(bts.discover().refs[1]).points, src.load(refs[1]).points)
+
+
+def test_bts_index_base_is_checked_and_filled_refused(tmp_path):
+    info = write_nyuv2_bts(tmp_path, listed=(1, 2, 3, 4), missing=())
+    wrong = write_split(tmp_path / "wrong.txt", [("kitchen_0004", 3)])  # image 3 is an office frame
+    ref = _src(tmp_path, wrong).discover().refs[0]
+    with pytest.raises(ValueError, match="lies in folder 'office' but the split lists scene 'kitchen_0004'"):
+        _src(tmp_path, wrong).load(ref)
+    with pytest.raises(ValueError, match="raw depth only"):
+        _src(tmp_path, info["split"], depth="filled").discover()
+    with pytest.raises(FileNotFoundError, match="layout=bts but no"):
+        (tmp_path / "empty").mkdir()
+        _src(tmp_path / "empty", info["split"], layout="bts").discover()
+
+
+def test_accepted_layouts_are_listed():
+    cls = get_source("nyuv2")
+    for layout in ("nyu_depth_v2_labeled.mat", "rgb_XXXX.png", "rgb_XXXXX.jpg", "sync_depth_XXXXX.png"):
+        assert layout in cls.layout
+    assert "BTS" in cls.description and "Marigold" in cls.description
+
+
+def test_depth_contract_refuses_implausible_depth(tmp_path):
+    from datakit.codecs import CodecError, write_png_u16
+
+    info = write_nyuv2_png(tmp_path, listed=(1,), missing=())
+    ref = _src(tmp_path, info["split"]).discover().refs[0]
+    depth = np.full((24, 40), 3000, np.uint16)
+    depth[2, 2] = 65000  # 65 m from a Kinect: another encoding (e.g. 1/5000 m units)
+    write_png_u16(tmp_path / ref.file("depth"), depth)
+    with pytest.raises(CodecError, match="1 of 960 values lie outside the plausible 0.001..20"):
+        _src(tmp_path, info["split"]).load(ref)

@@ -8,6 +8,17 @@ indices) (FIRM, NYU toolbox / metrics.md sec. 4). Marigold's extraction of the s
 (filled depth, uint16 mm), where XXXX is the one-based index into the .mat (CORROBORATED, Marigold
 ``nyu_dataset.py`` divides by 1000; index = the .mat column, checked against ``scenes`` when the .mat is read).
 
+The BTS layout (cleinc/bts ``extract_official_train_test_set_from_mat.py``, reused by many later works, Metric3D
+among them per issue reports) is accepted too: ``<base>/<sceneType>/rgb_XXXXX.jpg`` + ``sync_depth_XXXXX.png``
+where ``<base>`` is ``--src``, ``--src/official_splits/test`` or ``--src/test``. Facts from that script (FIRM): XXXXX
+is the **zero-based** image index (0-based ``enumerate`` of the .mat, so BTS ``rgb_00000`` = Marigold ``rgb_0001``;
+checked: the 654 BTS test names are exactly Marigold's indices minus one), the folder is the ``sceneTypes`` entry
+(``kitchen``, not ``kitchen_0004``), the PNG is ``rawDepths * 1000`` cast to uint16 (millimetres, truncated, 0 =
+missing: raw depth only, there is no filled map) and the JPEG has a black 7-px border (outside the Eigen crop);
+BTS's loader divides by 1000 (``png_depth_scale`` 0.001 applies unchanged). With the packaged (Marigold) list an
+image is found by its index in any scene-type folder, and the folder must be the scene's type (``check_scene``);
+a split in BTS's own format (``nyudepthv2_test_files_with_gt.txt``: ``rgb depth focal`` rows) is read as well.
+
 Test list: the packaged copy of Marigold's ``filename_list_test.txt`` (654 rows ``rgb depth filled``), or any file
 in that format (``split=``), or a ``splits.mat`` (its ``testNdxs``). With the .mat layout the index and scene come
 from each row's ``rgb_XXXX`` name and folder; a listed index beyond the file, or whose scene disagrees with the
@@ -37,6 +48,7 @@ from typing import Literal
 import h5py
 import numpy as np
 
+from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_mat, read_png_rgb, read_png_u16
 from datakit.schema import Sample
 from datakit.sources import register
@@ -50,12 +62,22 @@ from datakit.sources._benchmarks import (
     points_from_depth,
     range_mask,
     read_split,
+    rel,
     resolve_split,
 )
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import FINITE, POSITIVE, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
 
 LABELED_MAT = "nyu_depth_v2_labeled.mat"
 _INDEX = re.compile(r"rgb_(\d+)\.png$")
+_BTS_INDEX = re.compile(r"rgb_(\d{5})\.jpg$")  # BTS names: zero-based, five digits
+_BTS_BASES = (".", "official_splits/test", "test")
+_SCENE_NUMBER = re.compile(r"_\d+[a-z]?$")  # kitchen_0004a -> kitchen (the scene type)
+DEPTH_SPEC = ArraySpec(
+    "NYUv2 depth (metres)",
+    kinds="f",
+    finite_range=(1e-3, 20.0),
+    doc="Kinect depth in metres (.mat) or uint16 millimetres (PNG), 0 = missing, at most ~10 m",
+)
 _PART = re.compile(r"(?<=\d)[a-z]$")
 
 
@@ -64,7 +86,7 @@ class NYUv2Options:
     # one field per line with its source comment (the formatter would split them)
     # fmt: off
     split: str = ""  # test list: "" = packaged Marigold list (654 rows), a .txt in that format, or a splits.mat (testNdxs)
-    layout: Literal["auto", "mat", "png"] = "auto"  # auto: nyu_depth_v2_labeled.mat at the root if present, else Marigold's PNGs
+    layout: Literal["auto", "mat", "png", "bts"] = "auto"  # auto: the .mat at the root, else BTS's rgb_XXXXX.jpg if found, else Marigold's PNGs
     depth: Literal["raw", "filled"] = "raw"  # raw Kinect depth (Marigold's protocol) or the colourisation-filled maps
     min_depth: float = 1e-3  # valid iff min_depth < d < max_depth, metres (Marigold nyu config; FIRM)
     max_depth: float = 10.0  # upper bound of valid depth, metres (Marigold nyu config; FIRM)
@@ -74,10 +96,20 @@ class NYUv2Options:
     cx: float = 325.5824  # RGB principal point x, px (NYU toolbox; CORROBORATED)
     cy: float = 253.7362  # RGB principal point y, px (NYU toolbox; CORROBORATED)
     pixel_convention: BenchPixelConvention = "one-based"  # of fx..cy: the toolbox indexes pixels from 1 (INFERRED)
-    png_depth_scale: float = 0.001  # metres per unit of Marigold's depth/filled PNGs: millimetres (CORROBORATED)
+    png_depth_scale: float = 0.001  # metres per unit of Marigold's depth/filled and BTS's sync_depth PNGs: millimetres (CORROBORATED; BTS writes raw * 1000)
     depth_kind: Literal["z", "ray"] = "z"  # Kinect depth is planar z (FIRM)
     check_scene: bool = True  # .mat layout: the split row's scene must match the .mat's scenes entry (a trailing a/b/c part letter ignored)
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "min_depth": Check(ge=0, below="max_depth"),
+        "max_depth": POSITIVE_OR_INF,
+        "eigen_crop": Check(ge=0, lengths=(0, 4)),  # empty = off
+        "fx": POSITIVE,
+        "fy": POSITIVE,
+        "cx": FINITE,
+        "cy": FINITE,
+        "png_depth_scale": POSITIVE,
+    }
 
 
 def _mat_scene(f: h5py.File, index0: int) -> str | None:
@@ -112,7 +144,8 @@ class NYUv2Source(Source):
     points_dtype = "float32"  # benchmark ground truth: float16 would lose more than the source's precision
     version = "1"
     description = (
-        "NYU Depth V2 labeled test set (654, Eigen split): Kinect raw or filled depth, Eigen-crop mask"
+        "NYU Depth V2 labeled test set (654, Eigen split): Kinect raw or filled depth, Eigen-crop mask; "
+        "layouts: the official .mat, Marigold's PNGs, BTS/Metric3D's rgb_XXXXX.jpg + sync_depth_XXXXX.png"
     )
     layout = """\
 either the official MATLAB files:
@@ -121,7 +154,10 @@ either the official MATLAB files:
 or Marigold's extraction (paths as in the split list):
   test/<scene>/rgb_XXXX.png       RGB; XXXX = one-based index into the .mat
   test/<scene>/depth_XXXX.png     raw depth, uint16 mm (0 = missing)
-  test/<scene>/filled_XXXX.png    filled depth, uint16 mm"""
+  test/<scene>/filled_XXXX.png    filled depth, uint16 mm
+or the BTS / Metric3D extraction (under <src>, <src>/official_splits/test or <src>/test):
+  <sceneType>/rgb_XXXXX.jpg       RGB; XXXXX = ZERO-based index into the .mat (rgb_00000 = Marigold rgb_0001)
+  <sceneType>/sync_depth_XXXXX.png   raw depth, uint16 mm (rawDepths x 1000; 0 = missing; no filled depth)"""
     sky_rule = (
         "none (indoor); missing Kinect depth (0) and pixels outside the Eigen crop / 1e-3..10 m are invalid"
     )
@@ -130,7 +166,31 @@ or Marigold's extraction (paths as in the split list):
     def _layout(self) -> str:
         if self.options.layout != "auto":
             return self.options.layout
-        return "mat" if (self.root / LABELED_MAT).exists() else "png"
+        if (self.root / LABELED_MAT).exists():
+            return "mat"
+        return "bts" if self._bts_files() else "png"
+
+    def _bts_files(self) -> dict[int, str]:
+        """Zero-based index -> root-relative folder of every BTS ``rgb_XXXXX.jpg`` (scene-type folders)."""
+        found: dict[int, str] = {}
+        for base in _BTS_BASES:
+            for folder in sorted(p for p in (self.root / base).glob("*/") if p.is_dir()):
+                for f in sorted(folder.glob("rgb_*.jpg")):
+                    m = _BTS_INDEX.search(f.name)
+                    if m:
+                        found.setdefault(int(m.group(1)), rel(self.root, folder))
+            if found:
+                return found
+        return found
+
+    def _bts_ref_files(self, scene: str, index: int, bts: dict[int, str]) -> tuple[tuple[str, str], ...]:
+        if self.options.depth != "raw":
+            raise ValueError(
+                "nyuv2: the BTS layout holds raw depth only (sync_depth = rawDepths x 1000); use depth=raw"
+            )
+        i0 = index - 1  # BTS names are zero-based
+        folder = bts.get(i0, _SCENE_NUMBER.sub("", scene))  # not on disk: the expected place, fails at load
+        return (("rgb", f"{folder}/rgb_{i0:05d}.jpg"), ("depth", f"{folder}/sync_depth_{i0:05d}.png"))
 
     def _entries(self) -> list[tuple[str, int, tuple[str, str, str] | None]]:
         """(scene, one-based index, (rgb, depth, filled) paths or None) per listed test image."""
@@ -149,10 +209,17 @@ or Marigold's extraction (paths as in the split list):
         out = []
         for n, cols in read_split(split, 3, 3):
             m = _INDEX.search(cols[0])
-            if m is None:
-                raise ValueError(f"{split}:{n}: rgb path {cols[0]!r} does not end in rgb_<index>.png")
+            bts = _BTS_INDEX.search(cols[0])
+            if m is None and bts is None:
+                raise ValueError(
+                    f"{split}:{n}: rgb path {cols[0]!r} ends in neither rgb_<index>.png (Marigold) nor "
+                    "rgb_<5-digit index>.jpg (BTS)"
+                )
             scene = Path(cols[0]).parent.name
-            out.append((scene, int(m.group(1)), (cols[0], cols[1], cols[2])))
+            if bts is not None:  # BTS's list: zero-based names, scene-type folders, (rgb, depth, focal) rows
+                out.append((scene, int(bts.group(1)) + 1, None))
+            else:
+                out.append((scene, int(m.group(1)), (cols[0], cols[1], cols[2])))  # type: ignore[union-attr]
         return out
 
     def discover(self) -> Discovery:
@@ -167,10 +234,18 @@ or Marigold's extraction (paths as in the split list):
                     hw = (int(h), int(w))
             except (OSError, KeyError, ValueError):
                 hw = None  # a broken file fails each sample at load, with the reason
+        bts = self._bts_files() if layout == "bts" else {}
+        if layout == "bts" and not bts:
+            raise FileNotFoundError(
+                f"{self.name}: layout=bts but no <sceneType>/rgb_XXXXX.jpg under {self.root} "
+                f"(or {', '.join(b for b in _BTS_BASES if b != '.')} below it). Expected layout:\n{self.layout}"
+            )
         for scene, index, paths in self._entries():
             frame = f"{index:04d}"
             if layout == "mat":
                 files: tuple[tuple[str, str], ...] = (("mat", LABELED_MAT),)
+            elif layout == "bts":
+                files = self._bts_ref_files(scene, index, bts)
             else:
                 if paths is None:
                     raise ValueError(
@@ -217,7 +292,20 @@ or Marigold's extraction (paths as in the split list):
                 raise ValueError(f"{path}: cannot read image {index} (truncated file?): {e}") from e
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"{path}: images[{index}] is {image.dtype} {image.shape}, expected uint8 HxWx3")
+        DEPTH_SPEC.check(f"{path} {key}[{index}]", depth)
         return image, depth
+
+    def _check_bts_folder(self, ref: SampleRef) -> None:
+        """BTS: the scene-type folder must be the listed scene's type (a wrong index base picks another image)."""
+        rgb = ref.file("rgb")
+        if not self.options.check_scene or not _BTS_INDEX.search(rgb) or ref.scene == "unknown":
+            return
+        folder = Path(rgb).parent.name
+        if folder not in (ref.scene, _SCENE_NUMBER.sub("", ref.scene)):
+            raise ValueError(
+                f"{self.path(rgb)}: image {ref.get('index')} lies in folder {folder!r} but the split lists scene "
+                f"{ref.scene!r} (wrong index base: BTS names are zero-based)"
+            )
 
     def load(self, ref: SampleRef) -> Sample:
         o = self.options
@@ -225,7 +313,10 @@ or Marigold's extraction (paths as in the split list):
             image, depth = self._load_mat(ref)
         else:
             image = read_png_rgb(self.path(ref.file("rgb")))
-            depth = read_png_u16(self.path(ref.file("depth"))).astype(np.float64) * o.png_depth_scale
+            depth_path = self.path(ref.file("depth"))
+            depth = read_png_u16(depth_path).astype(np.float64) * o.png_depth_scale
+            DEPTH_SPEC.check(depth_path, depth)
+            self._check_bts_folder(ref)
         hw = check_same_hw(ref.id, rgb=image, depth=depth)
         valid = range_mask(depth, o.min_depth, o.max_depth)
         if o.eigen_crop:
