@@ -161,3 +161,20 @@ def test_bad_annotations_raise_clearly(tmp_path):
     (tmp_path / "valid" / "frame_annotations_valid.jgz").write_bytes(b"\x1f\x8b garbage")
     with pytest.raises(ValueError, match="frame_annotations_valid.jgz"):
         DynamicReplicaSource(tmp_path).discover()
+
+
+def test_depth_contract_refuses_a_plain_uint16_depth(tmp_path):
+    """A millimetre uint16 PNG in the depths folder: its values read as float16 bits include negative depths."""
+    from datakit.codecs import CodecError, write_png_u16
+
+    write_dynamic_replica(tmp_path)
+    src = DynamicReplicaSource(tmp_path)
+    ref = src.discover().refs[0]
+    src.load(ref)
+    mm = np.linspace(500, 60000, H * W).reshape(H, W).astype(np.uint16)  # 0.5 .. 60 m in mm
+    write_png_u16(tmp_path / ref.source, mm)
+    with pytest.raises(
+        CodecError, match="Dynamic Replica depth: .* values lie outside the plausible 0..65504"
+    ) as e:
+        src.load(ref)
+    assert ref.source in str(e.value)

@@ -20,9 +20,17 @@ Intrinsics (FIRM, official ``_get_pytorch3d_camera`` and map-anything): ``viewpo
 ``intrinsics_format == "ndc_isotropic"`` or ``(W/2, H/2)`` per axis for ``"ndc_norm_image_bounds"``:
 ``fx = f0 * sx, fy = f1 * sy, cx = W/2 - p0 * sx, cy = H/2 - p1 * sy``. The sign flip of the principal point is
 the PyTorch3D camera's +X left / +Y up turned into image x right / y down, so the resulting pixel K (and the
-points) are already in OpenCV axes. Pixel convention of these W/2 terms: UNVERIFIED (0.5 px); default corner,
-because PyTorch3D's screen space puts (0, 0) at the top-left corner of the top-left pixel and its renderers use
-align_corners=False (pytorch3d.org/docs/cameras) -- ``pixel_convention``.
+points) are already in OpenCV axes. Pixel convention of these W/2 terms, the evidence both ways (0.5 px):
+- corner: PyTorch3D documents its screen space with (0, 0) at the top-left corner of the top-left pixel and
+  (W, H) at the bottom-right corner of the bottom-right one, and all its renderers work align_corners=False
+  (pytorch3d.org/docs/cameras; commit bf3bc6f made the camera classes agree); the dataset's own code builds
+  PyTorch3D ``PerspectiveCameras`` from these annotations (``_get_pytorch3d_camera``) and renders with PyTorch3D;
+- int-centre: some CO3D users convert the same annotation format with (W - 1) / 2 (a published conversion in
+  facebookresearch/co3d issue 4), and PyTorch3D's camera classes used align_corners=True before that commit.
+Default **corner** (unchanged): the documented convention of the library the dataset's code uses.
+Depth contract (``DEPTH_SPEC``): float16 patterns, finite values 0 .. 65504 (float16's range; negative depth is
+never stored), NaN and +-inf allowed (invalid); a PNG whose bits decode to negative depths (not this encoding)
+fails the frame naming the file.
 
 Stereo: the left and right cameras are separate samples (``camera`` = ``camera_name``). Sky: indoor, none.
 The ``real`` split has no ground-truth depth; its frames are listed as excluded (``no_depth_splits``), as are
@@ -43,14 +51,24 @@ from typing import Any
 
 import numpy as np
 
+from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_json_gz, read_png_float16, read_png_rgb
 from datakit.geometry import PixelConvention, backproject, intrinsics_matrix, to_corner_intrinsics
 from datakit.schema import Sample
 from datakit.sources import register
-from datakit.sources.base import Discovery, Excluded, SampleRef, Source
+from datakit.sources.base import NON_NEGATIVE, Discovery, Excluded, SampleRef, Source
 
 _ANNOT_RE = re.compile(r"^frame_annotations_(.+)\.jgz$")
 _CAMERA_RE = re.compile(r"_source_(left|right)$")
+DEPTH_SPEC = ArraySpec(
+    "Dynamic Replica depth",
+    kinds="f",
+    finite_range=(0.0, 65504.0),
+    nan_ok=True,
+    posinf_ok=True,
+    neginf_ok=True,
+    doc="float16 bit patterns of planar depth in metres in a uint16 PNG",
+)
 
 
 @dataclass
@@ -64,6 +82,7 @@ class DynamicReplicaOptions:
     pixel_convention: PixelConvention = "corner"  # of the W/2 - p*s principal point (UNVERIFIED 0.5 px; PyTorch3D screen space is corner-based)
     depth_eps: float = 1e-5  # depth below this is invalid (FIRM: official loader depth_eps)
     # fmt: on
+    checks = {"depth_eps": NON_NEGATIVE}  # allowed values (datakit.sources.base.Check)
 
 
 def ndc_to_pixels(
@@ -229,7 +248,7 @@ record paths (image.path, depth.path) are relative to the folder holding the seq
     def load(self, ref: SampleRef) -> Sample:
         opts = self.options
         depth_path, rgb_path = self.path(ref.file("depth")), self.path(ref.file("rgb"))
-        depth = read_png_float16(depth_path).astype(np.float64)
+        depth = DEPTH_SPEC.check(depth_path, read_png_float16(depth_path)).astype(np.float64)
         image = read_png_rgb(rgb_path)
         if depth.shape != tuple(ref.hw) or image.shape[:2] != tuple(ref.hw):  # type: ignore[arg-type]
             raise ValueError(
