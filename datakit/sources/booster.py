@@ -42,7 +42,7 @@ from datakit.sources._benchmarks import (
     range_mask,
     rel,
 )
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
 
 CALIB = "calib_00-02.xml"
 
@@ -61,6 +61,11 @@ class BoosterOptions:
     use_mask: bool = True  # fold mask_00.png (0 = no GT) into valid (FIRM)
     pixel_convention: BenchPixelConvention = "int-centre"  # of the OpenCV calibration (UNVERIFIED)
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "baseline_scale": POSITIVE,
+        "min_depth": Check(ge=0, below="max_depth"),
+        "max_depth": POSITIVE_OR_INF,
+    }
 
 
 @functools.lru_cache(maxsize=64)

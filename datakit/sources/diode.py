@@ -42,7 +42,7 @@ from datakit.sources._benchmarks import (
     read_split,
     resolve_split,
 )
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import FINITE, POSITIVE, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
 
 DOMAINS = ("indoors", "outdoor")
 
@@ -62,6 +62,14 @@ class DiodeOptions:
     pixel_convention: BenchPixelConvention = "corner"  # cx = W/2 exactly: a centred corner-convention camera (INFERRED)
     depth_kind: Literal["z", "ray"] = "z"  # loaders treat the laser depth as planar z (INFERRED)
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "min_depth": Check(ge=0, below="max_depth"),
+        "max_depth": POSITIVE_OR_INF,
+        "fx": POSITIVE,
+        "fy": POSITIVE,
+        "cx": FINITE,
+        "cy": FINITE,
+    }
 
 
 @register

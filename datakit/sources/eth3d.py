@@ -48,7 +48,7 @@ from datakit.sources._benchmarks import (
     read_split,
     resolve_split,
 )
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import COUNT, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 N_PARAMS = {"PINHOLE": 4, "SIMPLE_PINHOLE": 3, "THIN_PRISM_FISHEYE": 12}
@@ -66,6 +66,11 @@ class Eth3dOptions:
     depth_kind: Literal["z", "ray"] = "z"  # ground-truth depth is planar z (INFERRED)
     undistort_iters: int = 20  # Newton steps inverting THIN_PRISM_FISHEYE (converges to 1e-12 in < 10 for ETH3D)
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "min_depth": Check(ge=0, below="max_depth"),
+        "max_depth": POSITIVE_OR_INF,
+        "undistort_iters": COUNT,
+    }
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,16 @@ from datakit.sources._benchmarks import (
     range_mask,
     rel,
 )
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import (
+    COUNT,
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_OR_INF,
+    Check,
+    Discovery,
+    SampleRef,
+    Source,
+)
 
 SEQUENCE = re.compile(r"^scene(\d+)_traj\d+(_naked)?_\d+$")
 
@@ -64,6 +73,15 @@ class HammerOptions:
     depth_kind: Literal["z", "ray"] = "z"  # rendered depth is planar z (INFERRED)
     search_depth: int = 3  # how many folder levels under the root to look for sequence folders
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "test_scenes": NON_NEGATIVE,
+        "frame_stride": COUNT,
+        "depth_scale": POSITIVE,
+        "min_depth": Check(ge=0, below="max_depth"),
+        "max_depth": POSITIVE_OR_INF,
+        "intrinsics": Check(gt=0, lengths=(0, 4)),
+        "search_depth": NON_NEGATIVE,
+    }
 
 
 @functools.lru_cache(maxsize=128)

@@ -42,7 +42,7 @@ from datakit.sources._benchmarks import (
     range_mask,
     resolve_split,
 )
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
 
 CORE = "ibims1_core_raw"
 
@@ -59,6 +59,11 @@ class Ibims1Options:
     pixel_convention: BenchPixelConvention = "corner"  # of calib/<name>.txt (UNVERIFIED)
     depth_kind: Literal["z", "ray"] = "z"  # laser depth rendered as planar z (INFERRED)
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "depth_scale": POSITIVE,
+        "min_depth": Check(ge=0, below="max_depth"),
+        "max_depth": POSITIVE_OR_INF,
+    }
 
 
 @functools.lru_cache(maxsize=256)

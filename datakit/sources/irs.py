@@ -47,7 +47,7 @@ from datakit.codecs import exr_channels, read_exr_channel, read_png_rgb
 from datakit.geometry import PixelConvention, backproject, intrinsics_matrix, to_corner_intrinsics
 from datakit.schema import Sample
 from datakit.sources import register
-from datakit.sources.base import Discovery, Excluded, SampleRef, Source
+from datakit.sources.base import FINITE, POSITIVE, POSITIVE_OR_INF, Discovery, Excluded, SampleRef, Source
 
 _DISP_RE = re.compile(r"^d_(\d+)\.exr$")
 
@@ -66,6 +66,13 @@ class IRSOptions:
     disparity_channel: str | None = None  # EXR channel of d_*.exr; None = the only channel, else G (SINGLE: official reader reads G)
     max_depth_m: float | None = 200.0  # depth beyond this -> invalid (CUT3R's cut, SINGLE); None = no cap
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "focal_px": POSITIVE,
+        "baseline_m": POSITIVE,
+        "cx": FINITE,
+        "cy": FINITE,
+        "max_depth_m": POSITIVE_OR_INF,
+    }
 
 
 def _tokens_match(folder: str, token: str) -> bool:

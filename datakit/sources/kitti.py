@@ -53,7 +53,7 @@ from datakit.sources._benchmarks import (
     read_split,
     resolve_split,
 )
-from datakit.sources.base import Discovery, Excluded, SampleRef, Source
+from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Check, Discovery, Excluded, SampleRef, Source
 
 # Marigold's crop fractions: (top, bottom, left, right) of the evaluation mask, as fractions of H and W.
 EVAL_CROPS = {
@@ -79,6 +79,12 @@ class KittiOptions:
     check_split_focal: bool = True  # the split's focal column must equal P_rect[0, 0] (catches a wrong calibration folder)
     depth_kind: Literal["z", "ray"] = "z"  # the annotated depth is planar z (FIRM)
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "depth_scale": POSITIVE,
+        "min_depth": Check(ge=0, below="max_depth"),
+        "max_depth": POSITIVE_OR_INF,
+        "kb_crop_hw": Check(ge=1, lengths=(2,)),
+    }
 
 
 @functools.lru_cache(maxsize=32)

@@ -44,7 +44,7 @@ from datakit.sources._common_ii import (
     rel,
     walk_dirs,
 )
-from datakit.sources.base import Discovery, Excluded, SampleRef, Source
+from datakit.sources.base import NON_NEGATIVE, POSITIVE, Check, Discovery, Excluded, SampleRef, Source
 
 SPLIT_INFO = "split_info.json"
 NEAR, FAR, DIVISOR = 1.0, 1000.0, 0.004  # FIRM, official load_depth
@@ -60,6 +60,12 @@ class OmniWorldGameOptions:
     pixel_convention: PixelConvention = "corner"  # of cx, cy in camera/split_k.json (FIRM: official code uses u + 0.5)
     max_search_depth: int = 3  # how deep under the root folders holding split_info.json are searched
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "metric_scale": POSITIVE,
+        "min_norm": Check(ge=0, lt=1),
+        "sky_raw_above": Check(ge=0, le=65535),
+        "max_search_depth": NON_NEGATIVE,
+    }
 
 
 def decode_depth(raw: np.ndarray, metric_scale: float = 1.0) -> np.ndarray:

@@ -37,7 +37,7 @@ from datakit.codecs import CodecError, read_json, read_png_rgb, read_png_u8, rea
 from datakit.geometry import DepthKind, backproject, intrinsics_matrix, to_corner_intrinsics
 from datakit.schema import Sample
 from datakit.sources import register
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import POSITIVE, Discovery, SampleRef, Source
 
 SCENES_DIR = "scenes"
 FILES = (("rgb", "rgb.png"), ("depth", "depth.png"), ("sky", "sky.png"), ("intrinsics", "intrinsics.json"))
@@ -49,6 +49,7 @@ class ProceduralOptions:
     depth_scale: float = 0.001  # metres per unit of depth.png: millimetres (FIRM: datakit.synth.DEPTH_SCALE)
     depth_kind: DepthKind = "z"  # depth.png holds planar z (FIRM: datakit.synth renders z); "ray" = distance to the optical centre
     # fmt: on
+    checks = {"depth_scale": POSITIVE}  # allowed values (datakit.sources.base.Check)
 
 
 def read_intrinsics(path: Path) -> tuple[np.ndarray, tuple[int, int]]:

@@ -36,7 +36,7 @@ from datakit.geometry import DepthKind, PixelConvention
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import check_hw, corner_k, list_files, natural_key, points_from_depth, rel
-from datakit.sources.base import Discovery, SampleRef, Source
+from datakit.sources.base import NON_NEGATIVE, POSITIVE, POSITIVE_OR_INF, Discovery, SampleRef, Source
 
 CAMERA_FILE = "camera_metadata.json"
 
@@ -55,6 +55,14 @@ class UrbanSynOptions:
     sensor_width_mm: float | None = None  # idem: fx = focal_length_mm / sensor_width_mm * W
     sensor_height_mm: float | None = None  # idem: fy = focal_length_mm / sensor_height_mm * H
     # fmt: on
+    checks = {  # allowed values (datakit.sources.base.Check)
+        "depth_scale": POSITIVE,
+        "sky_train_id": NON_NEGATIVE,
+        "max_depth_m": POSITIVE_OR_INF,
+        "focal_length_mm": POSITIVE,
+        "sensor_width_mm": POSITIVE,
+        "sensor_height_mm": POSITIVE,
+    }
 
 
 @functools.lru_cache(maxsize=8)
