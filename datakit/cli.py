@@ -1,4 +1,4 @@
-"""`datakit`: synth | convert | inspect | verify | preview | sources | mix."""
+"""`datakit`: synth | convert | unlock | inspect | verify | preview | sources | mix."""
 
 from __future__ import annotations
 
@@ -55,6 +55,21 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     report = convert(cfg)
     print(report.summary())
     print(f"discovered={report.discovered} converted={report.converted} failed={report.failed}")
+    if report.converted == 0:  # nothing usable was produced: that is not a success
+        why = (
+            f"every one of the {report.failed} samples failed (reasons in {report.out}/failures.parquet)"
+            if report.failed
+            else f"no samples were discovered under {args.src}"
+        )
+        print(f"datakit convert: error: {why}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_unlock(args: argparse.Namespace) -> int:
+    from datakit.outlock import break_lock
+
+    print(break_lock(args.out))
     return 0
 
 
@@ -186,6 +201,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=_cmd_convert)
+
+    u = sub.add_parser("unlock", help="remove the writer lock a dead conversion left on an object store")
+    u.add_argument("out")
+    u.set_defaults(func=_cmd_unlock)
 
     i = sub.add_parser("inspect", help="summarise a converted dataset or a mixture")
     i.add_argument("out")

@@ -13,9 +13,11 @@ listed separately with their reason.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 import traceback
@@ -25,9 +27,11 @@ from pathlib import Path
 from typing import Any
 
 from datakit import manifest as mf
+from datakit.outlock import writer_lock
 from datakit.schema import Sample
-from datakit.shards import write_shard
+from datakit.shards import SHARDS_DIR, write_shard
 from datakit.sources import SampleRef, Source, get_source, parse_options
+from datakit.storage import is_url
 
 PARTS_DIR = "parts"
 PLAN_FILE = "plan.json"
@@ -84,12 +88,16 @@ class ShardPlan:
 
 
 def build_options(source_cls: type[Source], options: Any) -> Any:
+    """The source's Options from an instance or a dict (strings are parsed); errors name the source."""
     if options is None:
         return source_cls.Options()
     if isinstance(options, dict):
-        if all(isinstance(v, str) for v in options.values()):
-            return parse_options(source_cls.Options, options)
-        return source_cls.Options(**options)
+        try:
+            if all(isinstance(v, str) for v in options.values()):
+                return parse_options(source_cls.Options, options)
+            return source_cls.Options(**options)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{source_cls.name}: {exc}") from None
     return options
 
 
@@ -147,14 +155,25 @@ def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
         except Exception as exc:  # noqa: BLE001 - every failure is recorded, none crashes the conversion
             failures.append({"id": f"{source.name}/{ref.id}", "source": ref.source, "reason": _reason(exc)})
     rows: list[dict] = []
-    if samples:
-        stored = write_shard(
-            out, plan.name, samples, points_dtype=plan.points_dtype, image_codec=plan.image_codec
-        )
-        rows = [mf.manifest_row(s, st) for s, st in zip(samples, stored, strict=True)]
-    part = {"shard": plan.name, "rows": rows, "failures": failures, "counters": dict(counters)}
-    _atomic_write_json(out / PARTS_DIR / f"{plan.name}.json", part)
+    try:
+        if samples:
+            stored = write_shard(
+                out, plan.name, samples, points_dtype=plan.points_dtype, image_codec=plan.image_codec
+            )
+            rows = [mf.manifest_row(s, st) for s, st in zip(samples, stored, strict=True)]
+        part = {"shard": plan.name, "rows": rows, "failures": failures, "counters": dict(counters)}
+        _atomic_write_json(out / PARTS_DIR / f"{plan.name}.json", part)
+    except (
+        OSError
+    ) as exc:  # a full disk stops the run with one clear line (a sample's fault is recorded above)
+        if exc.errno == errno.ENOSPC:
+            raise DiskFull(f"no space left on device while writing shard {plan.name} under {out}") from None
+        raise
     return part
+
+
+class DiskFull(RuntimeError):
+    """The output's device is full: the conversion stops (a rerun resumes once there is space)."""
 
 
 def _reason(exc: BaseException) -> str:
@@ -186,17 +205,14 @@ def _load_part(out: Path, name: str) -> dict | None:
 def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfig, on_done) -> None:
     import ray
 
+    from datakit.ray_local import init_local, shutdown_local
+
     started_here = not ray.is_initialized()
     if started_here:
-        if cfg.address:
+        if cfg.address:  # a cluster is used exactly as its operator configured it
             ray.init(address=cfg.address, log_to_driver=False)
-        else:
-            ray.init(
-                num_cpus=cfg.workers or os.cpu_count(),
-                include_dashboard=False,
-                log_to_driver=False,
-                configure_logging=False,
-            )
+        else:  # a private session: loopback only, reaped with this driver (datakit.ray_local)
+            init_local(num_cpus=cfg.workers or os.cpu_count())
     remote = ray.remote(num_cpus=1, max_retries=1)(convert_shard)
     source_ref = ray.put(source)
     # At most `workers` shards in flight (all cores of the cluster when None): --workers also caps a
@@ -212,25 +228,73 @@ def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfi
             done, _ = ray.wait(list(pending), num_returns=1)
             for obj in done:
                 pending.pop(obj)
-                on_done(ray.get(obj))
+                try:
+                    part = ray.get(obj)
+                except ray.exceptions.RayTaskError as exc:
+                    if isinstance(exc.cause, DiskFull):  # one line, not the remote traceback
+                        raise DiskFull(str(exc.cause)) from None
+                    raise
+                on_done(part)
     except BaseException:
         for obj in pending:
             ray.cancel(obj, force=True)
         raise
     finally:
         if started_here:  # a session we started must not keep its workers (and cores) after the conversion
-            ray.shutdown()
+            shutdown_local()  # ray.shutdown(), then the watchdog reaps what is left of a local session
+
+
+def check_config(cfg: ConvertConfig) -> None:
+    """Refuse a bad configuration before anything is read or written; each error names field and value."""
+    if cfg.shard_size is None or int(cfg.shard_size) < 1:
+        raise ValueError(f"shard_size={cfg.shard_size!r} is not allowed: must be an integer >= 1")
+    if cfg.limit is not None and int(cfg.limit) < 1:
+        raise ValueError(f"limit={cfg.limit!r} is not allowed: must be an integer >= 1 (or unset for all)")
+    if cfg.workers is not None and int(cfg.workers) < 1:
+        raise ValueError(f"workers={cfg.workers!r} is not allowed: must be an integer >= 1 (or unset)")
+    if not is_url(cfg.out) and Path(cfg.out).exists() and not Path(cfg.out).is_dir():
+        raise ValueError(
+            f"out={str(cfg.out)!r} is an existing file; --out must be a directory (new or a "
+            "previous conversion's)"
+        )
 
 
 def convert(cfg: ConvertConfig) -> ConversionReport:
-    """Convert one dataset; see the module docstring."""
+    """Convert one dataset; see the module docstring. Holds the output's writer lock for the whole run."""
     t0 = time.time()
+    check_config(cfg)
     source_cls = get_source(cfg.source)
-    source = source_cls(cfg.src, build_options(source_cls, cfg.options))
+    source = source_cls(cfg.src, build_options(source_cls, cfg.options))  # options are validated here
     source.check_root()
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    with writer_lock(cfg.out):
+        out = Path(cfg.out)
+        remove_stale_temps(out)
+        try:
+            return _convert_locked(cfg, source, out, t0)
+        except OSError as exc:
+            if exc.errno == errno.ENOSPC and not isinstance(exc, DiskFull):
+                raise DiskFull(f"no space left on device while writing the manifest under {out}") from exc
+            raise
 
+
+def remove_stale_temps(out: Path) -> list[Path]:
+    """Remove the temporary shards and part files an earlier (crashed) run left under ``out``.
+
+    Only called with the writer lock held, so no other conversion is writing here; only this engine's own
+    temporary names are touched (``shards/.tmp-shard_*``, ``parts/.tmp-*``), never anything else.
+    """
+    removed: list[Path] = []
+    for pattern in (f"{SHARDS_DIR}/.tmp-shard_*", f"{PARTS_DIR}/.tmp-*"):
+        for p in out.glob(pattern):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+def _convert_locked(cfg: ConvertConfig, source: Source, out: Path, t0: float) -> ConversionReport:
     discovery = source.discover()
     refs = list(discovery.refs)
     if cfg.limit is not None:
@@ -241,7 +305,9 @@ def convert(cfg: ConvertConfig) -> ConversionReport:
         raise RuntimeError(f"{source.name}: discovery returned duplicate sample ids, e.g. {dup}")
     plans = plan_shards(refs, cfg.shard_size)
     storage = shard_storage(cfg, source)
-    plans = [replace(p, points_dtype=storage["points_dtype"], image_codec=storage["image_codec"]) for p in plans]
+    plans = [
+        replace(p, points_dtype=storage["points_dtype"], image_codec=storage["image_codec"]) for p in plans
+    ]
     fingerprint = _fingerprint(source, plans)
 
     plan_path = out / PLAN_FILE

@@ -11,10 +11,12 @@ import pytest
 def ray_session():
     ray = pytest.importorskip("ray")
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    from datakit.ray_local import init_local, shutdown_local
+
     if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        init_local(num_cpus=2)  # what `datakit convert` starts: loopback only, reaped with this process
     yield ray
-    ray.shutdown()
+    shutdown_local()
 
 
 @pytest.fixture(scope="session")

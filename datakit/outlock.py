@@ -1,0 +1,167 @@
+"""One writer per output: an exclusive lock on a conversion's ``--out`` for the whole run.
+
+Why: the plan check (``plan.json``) is read-then-write, so two conversions started together on one output
+could both pass it and interleave shards built with different options. The lock makes the second one fail
+at once, with a message naming the holder (pid, host, start time, command).
+
+* Local directory: ``fcntl.flock`` on ``OUT/.writer.lock``. The kernel drops the lock when the holder exits
+  (even on ``kill -9``), so a local lock is never stale; the file's JSON content only names the holder.
+  Over NFS, Linux emulates ``flock`` with POSIX byte-range locks, which the server arbitrates.
+* Object store (``s3://...``): there is no flock, so the lock is an object created with a conditional put
+  (``Store.create_exclusive``: "only if absent") holding pid, host, time and a random token. It is deleted
+  when the run ends. A run killed with ``kill -9`` leaves it behind: a later run on the *same host* whose
+  recorded pid is no longer alive breaks it by itself; otherwise ``datakit unlock OUT`` removes it (only do
+  that when you know the holder is dead).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from datakit.storage import Store, is_url, open_store
+
+LOCK_NAME = ".writer.lock"
+
+
+class OutputLocked(RuntimeError):
+    """Another process holds the output's writer lock."""
+
+
+def _holder_info(purpose: str) -> dict:
+    return {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "command": " ".join(sys.argv)[:300] or purpose,
+        "purpose": purpose,
+        "token": uuid.uuid4().hex,
+    }
+
+
+def describe_holder(raw: bytes | str) -> str:
+    """A one-line description of a lock's holder from its content (robust to garbage)."""
+    try:
+        h = json.loads(raw)
+        return f"pid {h['pid']} on host {h['host']} since {h['started']} ({h.get('command', '?')})"
+    except (ValueError, KeyError, TypeError):
+        return "an unknown process (the lock holds no readable holder record)"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+@contextmanager
+def writer_lock(out: str | os.PathLike, purpose: str = "datakit convert") -> Iterator[dict]:
+    """Hold the exclusive writer lock of ``out`` (a directory or an object-store URL) inside the block."""
+    if is_url(out):
+        with store_lock(open_store(out), purpose) as holder:
+            yield holder
+        return
+    with _local_lock(Path(out), purpose) as holder:
+        yield holder
+
+
+@contextmanager
+def _local_lock(out: Path, purpose: str) -> Iterator[dict]:
+    import fcntl
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raw = os.pread(fd, 4096, 0)
+            raise OutputLocked(
+                f"{out} is being written by another conversion: {describe_holder(raw)}; "
+                "wait for it to finish or use another --out"
+            ) from None
+        holder = _holder_info(purpose)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(holder).encode(), 0)
+        try:
+            yield holder
+        finally:
+            os.ftruncate(fd, 0)  # no holder named once released (the kernel releases the lock on close)
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def store_lock(store: Store, purpose: str = "datakit convert") -> Iterator[dict]:
+    """The object-store lock: a conditional put of ``.writer.lock``, deleted on release (see module doc)."""
+    holder = _holder_info(purpose)
+    data = json.dumps(holder).encode()
+    if not store.create_exclusive(LOCK_NAME, data):
+        try:
+            raw = store.read_bytes(LOCK_NAME)
+        except (OSError, FileNotFoundError):
+            raw = b""
+        if not _stale_here(raw) or not _break(store, raw) or not store.create_exclusive(LOCK_NAME, data):
+            raise OutputLocked(
+                f"{store.url} is being written by another conversion: {describe_holder(raw)}; wait for it to "
+                f"finish, or if that process is dead, remove the lock with `datakit unlock {store.url}`"
+            )
+    try:
+        yield holder
+    finally:
+        try:
+            current = store.read_bytes(LOCK_NAME)
+        except (OSError, FileNotFoundError):
+            current = b""
+        if current == data:  # never delete a lock someone else took after ours was broken
+            store.delete(LOCK_NAME)
+
+
+def _stale_here(raw: bytes) -> bool:
+    """True when the lock names a process on this host that no longer exists."""
+    try:
+        h = json.loads(raw)
+        return h["host"] == socket.gethostname() and not _pid_alive(int(h["pid"]))
+    except (ValueError, KeyError, TypeError):
+        return False
+
+
+def _break(store: Store, raw: bytes) -> bool:
+    print(
+        f"datakit: breaking the stale writer lock of {store.url} ({describe_holder(raw)}: not running)",
+        file=sys.stderr,
+    )
+    store.delete(LOCK_NAME)
+    return True
+
+
+def break_lock(out: str | os.PathLike) -> str:
+    """Remove an object-store writer lock left by a dead run; return what it named. Local locks are kernel
+    locks that die with their process, so there is nothing to break (a live holder is reported)."""
+    if is_url(out):
+        store = open_store(out)
+        if not store.exists(LOCK_NAME):
+            return f"{out}: no writer lock"
+        raw = store.read_bytes(LOCK_NAME)
+        store.delete(LOCK_NAME)
+        return f"{out}: removed the writer lock of {describe_holder(raw)}"
+    if not Path(out).is_dir():
+        return f"{out}: no such output directory"
+    try:
+        with _local_lock(Path(out), "datakit unlock"):
+            pass
+    except OutputLocked as exc:
+        raise OutputLocked(f"{exc} (a local lock is held by a live process; it cannot be stale)") from None
+    return f"{out}: not locked (local locks are released by the kernel when their holder exits)"

@@ -1,0 +1,155 @@
+"""The local Ray cluster a conversion starts: loopback only, and gone with its driver.
+
+Why: Ray's servers have no authentication, and by default a ``ray.init()`` on Linux binds the GCS, the
+raylet and every worker to all interfaces (``*:port``), so anyone on the network could submit code. Ray
+itself binds to 127.0.0.1 when the node's IP is the loopback address, which it chooses for a local session
+only where "clusters are not supported" (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``). ``init_local`` sets
+that switch for the duration of ``ray.init`` (Ray's child processes inherit it), so every Ray process of
+the session listens on 127.0.0.1 only; joining a cluster with ``--address`` is left exactly as the user
+configured it.
+
+Second, a driver killed with ``kill -9`` takes its GCS and raylet with it, but Ray's two agents
+(``ray::DashboardAgent``, ``ray::RuntimeEnvAgent``) notice within ~2 s and then block for up to 60 s in a
+hard-coded ``publish_error(..., timeout=60)`` to the GCS that is already gone. ``init_local`` therefore
+starts a tiny watchdog process that holds a pipe from the driver: when the pipe closes (the driver exited
+in any way), it kills the Ray processes this session started, recorded by pid *and* start time (so a reused
+pid is never hit), and nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+_watchdog: subprocess.Popen | None = None
+
+
+def init_local(num_cpus: int | None = None, **kwargs) -> None:
+    """``ray.init`` for a private single-node session: loopback only, no dashboard, a watchdog."""
+    global _watchdog
+    import ray
+    from ray._private import ray_constants
+
+    before = {pid for pid, _ in _descendants(os.getpid())}
+    old_env, old_const = os.environ.get(LOOPBACK_SWITCH), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[LOOPBACK_SWITCH] = "0"
+    ray_constants.ENABLE_RAY_CLUSTER = False  # read at call time by ray._private.services
+    try:
+        ray.init(
+            num_cpus=num_cpus or os.cpu_count(),
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+            **kwargs,
+        )
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = old_const
+        if old_env is None:
+            os.environ.pop(LOOPBACK_SWITCH, None)
+        else:
+            os.environ[LOOPBACK_SWITCH] = old_env
+    started = [(pid, st) for pid, st in _descendants(os.getpid()) if pid not in before and _is_ray(pid)]
+    _watchdog = _start_watchdog(started)
+
+
+def shutdown_local() -> None:
+    """``ray.shutdown`` and then let the watchdog remove whatever of the session is left."""
+    global _watchdog
+    import ray
+
+    ray.shutdown()
+    dog, _watchdog = _watchdog, None
+    if dog is not None and dog.stdin is not None:
+        dog.stdin.close()
+        try:
+            dog.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            dog.kill()
+
+
+# -- processes ------------------------------------------------------------------------------------------------
+def _start_time(pid: int) -> int | None:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return int(stat.rsplit(")", 1)[1].split()[19])  # field 22: start time in clock ticks since boot
+
+
+def _descendants(root: int) -> list[tuple[int, int]]:
+    """(pid, start time) of every live descendant of ``root`` (Linux /proc; empty elsewhere)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir() if Path("/proc").is_dir() else []:
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(ppid, []).append(int(entry.name))
+    out, stack = [], list(children.get(root, []))
+    while stack:
+        pid = stack.pop()
+        st = _start_time(pid)
+        if st is not None:
+            out.append((pid, st))
+        stack.extend(children.get(pid, []))
+    return out
+
+
+def _is_ray(pid: int) -> bool:
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return False
+    return cmd.startswith("ray::") or f"{os.sep}ray{os.sep}" in cmd
+
+
+def _start_watchdog(pids: list[tuple[int, int]]) -> subprocess.Popen | None:
+    if not pids or not Path("/proc").is_dir():
+        return None
+    dog = subprocess.Popen(
+        [sys.executable, "-m", "datakit.ray_local"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # a Ctrl-C to the driver's process group must not kill the watchdog first
+    )
+    assert dog.stdin is not None
+    dog.stdin.write((json.dumps(pids) + "\n").encode())
+    dog.stdin.flush()
+    return dog
+
+
+def _reap(pids: list[tuple[int, int]]) -> None:
+    """Kill the recorded processes that still exist with the same start time (TERM, then KILL)."""
+    alive = [pid for pid, st in pids if _start_time(pid) == st]
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for pid in alive:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.time() + 2.0
+        while alive and time.time() < deadline:
+            alive = [pid for pid, st in pids if _start_time(pid) == st]
+            time.sleep(0.05)
+        if not alive:
+            return
+
+
+def _watchdog_main() -> None:
+    pids = [tuple(p) for p in json.loads(sys.stdin.buffer.readline())]
+    sys.stdin.buffer.read()  # blocks until the driver closes the pipe or dies
+    time.sleep(0.5)  # a graceful ray.shutdown() gets the first chance
+    _reap(pids)  # type: ignore[arg-type]
+
+
+if __name__ == "__main__":
+    _watchdog_main()
