@@ -115,8 +115,9 @@ class AugmentConfig:
 
     @classmethod
     def stage2(cls) -> AugmentConfig:
-        """Stage 2 (512): smaller images upscaled; larger ones downscaled with p = 0.5, else cropped at native size."""
-        return cls(allow_native=True, downscale_p=0.5)
+        """Stage 2 (512): smaller images upscaled; larger ones downscaled with p = ``downscale_p`` (0.5), else
+        cropped at native size."""
+        return cls(allow_native=True)
 
     @classmethod
     def none(cls) -> AugmentConfig:
@@ -125,10 +126,10 @@ class AugmentConfig:
 
     @classmethod
     def preset(cls, name: str) -> AugmentConfig:
-        presets = {"stage1": cls.stage1, "stage2": cls.stage2, "none": cls.none}
-        if name not in presets:
-            raise ValueError(f"unknown augmentation preset {name!r}; known: {sorted(presets)}")
-        return presets[name]()
+        """The preset called ``name`` (``PRESETS``: the one list every config, CLI and stream goes through)."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown augmentation preset {name!r}; known: {sorted(PRESETS)}")
+        return getattr(cls, name)()
 
     def geometric_only(self) -> AugmentConfig:
         """The same geometry with every photometric op off (tests, debugging)."""
@@ -157,6 +158,13 @@ class AugmentConfig:
         return (
             self.crop == "random" or self.flip_p > 0 or self.allow_native or any(p > 0 for p in photometric)
         )
+
+
+# The named presets (YAML ``data.augment``, ``PointMapStream(augment=NAME)``); each is the classmethod of that name.
+PRESETS = ("stage1", "stage2", "none")
+DEFAULT_TRAIN_PRESET = (
+    "stage2"  # at S = 256 on SceneNet's 320x240 this is exactly stage 1 (nothing is larger)
+)
 
 
 def sample_rng(seed: int, position: int, sample_id: str) -> np.random.Generator:
@@ -206,17 +214,43 @@ def plan_window(
     return Window(top, left, side, flip)
 
 
+def _bits(a: np.ndarray) -> np.ndarray:
+    """An integer view of a float array (same bytes): nearest resampling, flips and the sign flip of X are
+    then bit copies in cv2's integer kernels, exact for any value (numpy's float16 arithmetic is slow)."""
+    return a.view(_BITS[a.dtype.itemsize]) if a.dtype.kind == "f" and a.dtype.itemsize in _BITS else a
+
+
+_BITS = {2: np.int16, 4: np.int32}
+
+
+def _negate_x(pts: np.ndarray) -> None:
+    """X = -X in place on an HxWx3 point array (or its ``_bits`` view): the sign bit, as ``*= -1`` would."""
+    x = pts[..., 0]
+    if pts.dtype.kind == "i":
+        np.bitwise_xor(x, np.iinfo(pts.dtype).min, out=x)
+    else:
+        np.negative(x, out=x)
+
+
 def apply_window(
-    image: np.ndarray, points: np.ndarray, mask: np.ndarray, win: Window, size: int, cfg: AugmentConfig
+    image: np.ndarray,
+    points: np.ndarray,
+    mask: np.ndarray,
+    win: Window,
+    size: int,
+    cfg: AugmentConfig,
+    copy: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Resample the window of image (uint8 HxWx3), points (float HxWx3) and mask byte (uint8 HxW) to S x S.
 
-    Points keep their dtype (float16 from a shard is fine: nearest neighbour copies values).
+    Points keep their dtype and their bits (nearest neighbour copies values; float16 from a shard is fine).
+    ``copy=False`` may return read-only views into the inputs when the window is a plain native crop (the
+    caller copies them into its batch anyway).
     """
     t, x0, s = win.top, win.left, win.side
     img, pts, msk = (
         image[t : t + s, x0 : x0 + s],
-        points[t : t + s, x0 : x0 + s],
+        _bits(points)[t : t + s, x0 : x0 + s],
         mask[t : t + s, x0 : x0 + s],
     )
     if s != size:
@@ -224,13 +258,18 @@ def apply_window(
         img = cv2.resize(img, (size, size), interpolation=interp)
         pts = cv2.resize(pts, (size, size), interpolation=NEAREST)
         msk = cv2.resize(msk, (size, size), interpolation=NEAREST)
-    if win.flip:
+        if win.flip:  # in place: the resized arrays are already ours
+            cv2.flip(img, 1, dst=img)
+            cv2.flip(pts, 1, dst=pts)
+            cv2.flip(msk, 1, dst=msk)
+    elif win.flip:
         img, pts, msk = cv2.flip(img, 1), cv2.flip(pts, 1), cv2.flip(msk, 1)
-        pts[..., 0] *= -1
-    elif s == size:
+    elif copy:
         # a plain crop is a view into the (possibly read-only) source arrays: copy, so the result is the caller's
         img, pts, msk = img.copy(), pts.copy(), msk.copy()
-    return img, pts, msk
+    if win.flip:
+        _negate_x(pts)
+    return img, pts.view(points.dtype), msk
 
 
 # --- photometric --------------------------------------------------------------------------------------------------
@@ -238,8 +277,12 @@ def apply_window(
 _RAMP = np.arange(256, dtype=np.float32)
 
 
+def _table(values: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(values), 0, 255).astype(np.uint8)
+
+
 def _lut(img: np.ndarray, table: np.ndarray) -> np.ndarray:
-    return cv2.LUT(img, np.clip(np.rint(table), 0, 255).astype(np.uint8))
+    return cv2.LUT(img, _table(table))
 
 
 def _gray(img: np.ndarray) -> np.ndarray:
@@ -247,12 +290,17 @@ def _gray(img: np.ndarray) -> np.ndarray:
 
 
 def adjust_brightness(img: np.ndarray, factor: float) -> np.ndarray:
-    return _lut(img, _RAMP * factor)
+    """``clip(rint(x * factor))`` per value; cv2's SIMD scaling computes exactly that (float32 product, round
+    half to even, saturate), twice as fast as the equivalent LUT (a test compares them on every value)."""
+    return cv2.convertScaleAbs(img, alpha=factor)  # the factor is positive: the abs never acts
 
 
 def adjust_contrast(img: np.ndarray, factor: float) -> np.ndarray:
-    mean = float(_gray(img).mean())
-    return _lut(img, _RAMP * factor + (1.0 - factor) * mean)
+    """Blend with the mean grey level: ``clip(rint(x * factor + (1 - factor) * mean))`` per value."""
+    mean = cv2.sumElems(_gray(img))[0] / (
+        img.shape[0] * img.shape[1]
+    )  # exact integer sum / n, as numpy's mean
+    return cv2.addWeighted(img, factor, img, 0.0, (1.0 - factor) * mean)
 
 
 def adjust_saturation(img: np.ndarray, factor: float) -> np.ndarray:
@@ -261,10 +309,12 @@ def adjust_saturation(img: np.ndarray, factor: float) -> np.ndarray:
 
 
 def adjust_hue(img: np.ndarray, shift: float) -> np.ndarray:
-    """Rotate the hue by ``shift`` of a full turn (HSV with the full 0..255 hue range)."""
+    """Rotate the hue by ``shift`` of a full turn (HSV with the full 0..255 hue range).
+
+    The rotation is uint8 addition in place on the H plane, whose wrap-around is the mod 256 of a turn."""
     hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV_FULL)
-    table = ((np.arange(256) + int(round(shift * 256))) % 256).astype(np.uint8)
-    hsv[..., 0] = cv2.LUT(hsv[..., 0], table)
+    h = hsv[..., 0]
+    np.add(h, np.uint8(int(round(shift * 256)) % 256), out=h)
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL)
 
 
@@ -274,11 +324,17 @@ def autocontrast(img: np.ndarray) -> np.ndarray:
     for ch, plane in enumerate(cv2.split(img)):
         lo, hi = cv2.minMaxLoc(plane)[:2]
         table[:, 0, ch] = (_RAMP - lo) * (255.0 / (hi - lo)) if hi > lo else _RAMP
-    return cv2.LUT(img, np.clip(np.rint(table), 0, 255).astype(np.uint8))
+    return cv2.LUT(img, _table(table))
 
 
 def equalize(img: np.ndarray) -> np.ndarray:
-    return cv2.merge([cv2.equalizeHist(np.ascontiguousarray(img[..., ch])) for ch in range(3)])
+    return cv2.merge([cv2.equalizeHist(plane) for plane in cv2.split(img)])
+
+
+def permute_channels(img: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """``img[..., order]`` through cv2 (split + merge: 6x faster than numpy's fancy indexing)."""
+    planes = cv2.split(img)
+    return cv2.merge([planes[int(k)] for k in order])
 
 
 def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
@@ -287,12 +343,14 @@ def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    """Encode (the codec takes BGR) and decode straight to RGB: the same bytes as swapping by hand."""
     ok, buf = cv2.imencode(
-        ".jpg", np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+        ".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
     )
     if not ok:
         raise RuntimeError("cv2 could not JPEG-encode an image")
-    return np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+    # our encoder writes no EXIF, so skipping the orientation lookup changes nothing and saves a third
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION)
 
 
 def grayscale(img: np.ndarray) -> np.ndarray:
@@ -300,7 +358,7 @@ def grayscale(img: np.ndarray) -> np.ndarray:
 
 
 def photometric(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
-    """Image-only ops of A.3 on a uint8 RGB image; returns a new uint8 image."""
+    """Image-only ops of A.3 on a uint8 RGB image; returns a new uint8 image (or ``img`` when nothing ran)."""
     if cfg.jitter_p > 0 and rng.random() < cfg.jitter_p:
         factors = (
             rng.uniform(1 - cfg.brightness, 1 + cfg.brightness),
@@ -319,7 +377,7 @@ def photometric(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -
     if cfg.equalize_p > 0 and rng.random() < cfg.equalize_p:
         img = equalize(img)
     if cfg.channel_permute_p > 0 and rng.random() < cfg.channel_permute_p:
-        img = np.ascontiguousarray(img[..., rng.permutation(3)])
+        img = permute_channels(img, rng.permutation(3))
     if cfg.jpeg_p > 0 and rng.random() < cfg.jpeg_p:
         img = jpeg(img, int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1)))
     if cfg.grayscale_p > 0 and rng.random() < cfg.grayscale_p:
@@ -328,6 +386,15 @@ def photometric(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -
 
 
 # --- one sample ---------------------------------------------------------------------------------------------------
+
+
+def _check(image: np.ndarray, points: np.ndarray, mask: np.ndarray) -> tuple[int, int]:
+    h, w = image.shape[:2]
+    if points.shape[:2] != (h, w) or mask.shape != (h, w):
+        raise ValueError(
+            f"augment: image {image.shape}, points {points.shape} and mask {mask.shape} disagree"
+        )
+    return h, w
 
 
 def augment(
@@ -342,11 +409,7 @@ def augment(
 
     Returns (image uint8 SxSx3, points SxSx3 in the input's float dtype, mask byte uint8 SxS, the window).
     """
-    h, w = image.shape[:2]
-    if points.shape[:2] != (h, w) or mask.shape != (h, w):
-        raise ValueError(
-            f"augment: image {image.shape}, points {points.shape} and mask {mask.shape} disagree"
-        )
+    h, w = _check(image, points, mask)
     win = plan_window(h, w, size, cfg, rng)
     img, pts, msk = apply_window(image, points, mask, win, size, cfg)
     if rng is not None:
@@ -354,10 +417,52 @@ def augment(
     return img, pts, msk, win
 
 
+def augment_into(
+    image: np.ndarray,
+    points: np.ndarray,
+    mask: np.ndarray,
+    cfg: AugmentConfig,
+    rng: np.random.Generator | None,
+    out_image: np.ndarray,
+    out_points: np.ndarray,
+    out_mask: np.ndarray,
+) -> Window:
+    """``augment`` written straight into one sample's slots of a batch, channels first: ``out_image`` (3,S,S)
+    uint8, ``out_points`` (3,S,S) float16 or float32, ``out_mask`` (S,S) uint8 (the loader's batch layout).
+
+    Same values as ``augment`` (a test holds them equal); the difference is the copies it saves: the planes
+    are split once into the batch (no HWC temporaries, no float conversion of the image), and points keep
+    their stored bits when ``out_points`` has the stored dtype (float16 -> float32 is exact when it has not).
+    """
+    h, w = _check(image, points, mask)
+    size = out_mask.shape[0]
+    if (
+        out_image.shape != (3, size, size)
+        or out_points.shape != (3, size, size)
+        or out_mask.shape != (size, size)
+    ):
+        raise ValueError(
+            f"augment_into: outputs {out_image.shape} {out_points.shape} {out_mask.shape} are not (3,S,S) (S,S)"
+        )
+    win = plan_window(h, w, size, cfg, rng)
+    img, pts, msk = apply_window(image, points, mask, win, size, cfg, copy=False)
+    if rng is not None:
+        img = photometric(img, cfg, rng)
+    cv2.split(img, list(out_image))
+    if out_points.dtype == pts.dtype:
+        cv2.split(_bits(pts), list(_bits(out_points)))
+    else:
+        np.copyto(out_points, pts.transpose(2, 0, 1))  # a widening cast (float16 -> float32): exact
+    np.copyto(out_mask, msk)
+    return win
+
+
 __all__ = [
     "AugmentConfig",
+    "PRESETS",
     "Window",
     "augment",
+    "augment_into",
     "apply_window",
     "plan_window",
     "photometric",
