@@ -4,12 +4,16 @@
 valid/sky fractions, depth percentiles, source path) and schema metadata naming the dataset, the converter
 version and the manifest format. ``failures.parquet`` has one row per sample that could not be converted;
 ``excluded.parquet`` one row per sample the dataset itself excludes.
+
+Every file here is read and written by location, a local path or an object-store URL
+(``s3://bucket/prefix/manifest.parquet``), through ``datakit.storage``: a whole-object write (atomic
+locally, one PUT on S3), so a reader never sees half a manifest.
 """
 
 from __future__ import annotations
 
+import io
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +23,7 @@ import pyarrow.parquet as pq
 
 from datakit.schema import Sample
 from datakit.shards import POINTS_DTYPE, StoredSample
+from datakit.storage import Store, is_url, join_location, split_location
 
 MANIFEST_FORMAT_VERSION = "1"
 MANIFEST_FILE = "manifest.parquet"
@@ -108,10 +113,69 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"not JSON-serialisable in sample meta: {type(obj).__name__}")
 
 
-def _atomic_write_table(table: pa.Table, path: Path) -> None:
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, path)
+def table_bytes(table: pa.Table) -> bytes:
+    """A table as parquet bytes (zstd), ready for one whole-object write."""
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="zstd")
+    return sink.getvalue().to_pybytes()
+
+
+def write_table_at(location: str | Path, table: pa.Table) -> str | Path:
+    """Write ``table`` as parquet to a file path or URL, whole (atomic rename locally, one PUT on S3)."""
+    store, key = split_location(location)
+    store.write_bytes(key, table_bytes(table))
+    return location if is_url(location) else Path(location)
+
+
+def read_table_at(location: str | Path, columns: list[str] | None = None) -> pa.Table:
+    """Read a parquet file from a path or URL (a URL is fetched whole, through ``datakit.storage``)."""
+    if not is_url(location):
+        return pq.read_table(str(location), columns=columns)
+    store, key = split_location(location)
+    return pq.read_table(pa.BufferReader(store.read_bytes(key)), columns=columns)
+
+
+def read_schema_at(location: str | Path) -> pa.Schema:
+    """A parquet file's schema (with metadata) from a path or URL: from a URL only the footer is fetched."""
+    if not is_url(location):
+        return pq.read_schema(str(location))
+    store, key = split_location(location)
+    return pq.read_schema(pa.PythonFile(StoreFile(store, key), mode="r"))
+
+
+class StoreFile(io.RawIOBase):
+    """A read-only, seekable file over one object of a ``Store`` (each read is one ranged GET)."""
+
+    def __init__(self, store: Store, key: str) -> None:
+        super().__init__()
+        self.store, self.key = store, key
+        self._size = store.size(key)
+        self._pos = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self._size}[whence]
+        self._pos = max(0, base + offset)
+        return self._pos
+
+    def readinto(self, buf) -> int:
+        n = max(0, min(len(buf), self._size - self._pos))
+        if n:
+            buf[:n] = self.store.read_range(self.key, self._pos, n)
+            self._pos += n
+        return n
+
+
+def _out_file(out: str | Path, name: str) -> str | Path:
+    return join_location(out, name) if is_url(out) else Path(out) / name
 
 
 def write_manifest(
@@ -120,9 +184,9 @@ def write_manifest(
     dataset: str,
     converter_version: str,
     storage: dict[str, str] | None = None,
-) -> Path:
-    """``storage``: how the shards store samples (points_dtype, image_codec, shard_format_version)."""
-    out = Path(out)
+) -> str | Path:
+    """``storage``: how the shards store samples (points_dtype, image_codec, shard_format_version).
+    ``out`` is a directory or a URL (``s3://bucket/prefix``)."""
     meta = {
         b"dataset": dataset.encode(),
         b"converter_version": str(converter_version).encode(),
@@ -131,54 +195,94 @@ def write_manifest(
     }
     meta.update({k.encode(): str(v).encode() for k, v in (storage or {}).items()})
     table = pa.Table.from_pylist(rows, schema=MANIFEST_SCHEMA).replace_schema_metadata(meta)
-    path = out / MANIFEST_FILE
-    _atomic_write_table(table, path)
-    return path
+    return write_table_at(_out_file(out, MANIFEST_FILE), table)
 
 
-def write_failures(out: str | Path, failures: list[dict]) -> Path:
-    path = Path(out) / FAILURES_FILE
-    _atomic_write_table(pa.Table.from_pylist(failures, schema=FAILURES_SCHEMA), path)
-    return path
+def write_failures(out: str | Path, failures: list[dict]) -> str | Path:
+    return write_table_at(
+        _out_file(out, FAILURES_FILE), pa.Table.from_pylist(failures, schema=FAILURES_SCHEMA)
+    )
 
 
-def write_excluded(out: str | Path, excluded: list[dict]) -> Path:
-    path = Path(out) / EXCLUDED_FILE
-    _atomic_write_table(pa.Table.from_pylist(excluded, schema=EXCLUDED_SCHEMA), path)
-    return path
+def write_excluded(out: str | Path, excluded: list[dict]) -> str | Path:
+    return write_table_at(
+        _out_file(out, EXCLUDED_FILE), pa.Table.from_pylist(excluded, schema=EXCLUDED_SCHEMA)
+    )
 
 
-def _resolve(path: str | Path, default_file: str) -> str:
+def write_json_at(location: str | Path, obj: Any) -> None:
+    """A JSON document written whole to a path or URL (provenance, conversion parts and plans)."""
+    store, key = split_location(location)
+    store.write_bytes(key, json.dumps(obj, default=_json_default).encode())
+
+
+def read_json_at(location: str | Path) -> Any | None:
+    """A JSON document from a path or URL; None if there is none (a missing object is not an error here)."""
+    store, key = split_location(location)
+    try:
+        return json.loads(store.read_bytes(key))
+    except FileNotFoundError:
+        return None
+
+
+def write_provenance(out: str | Path, provenance: dict) -> None:
+    write_json_at(_out_file(out, PROVENANCE_FILE), provenance)
+
+
+def resolve_manifest(path: str | Path, default_file: str = MANIFEST_FILE) -> str:
+    """The parquet a path names: the file itself, or ``default_file`` in a conversion's output directory.
+
+    A URL is a file when it ends in ``.parquet``, else the output "directory" (prefix) holding it.
+    """
     p = str(path)
-    if "://" not in p and Path(p).is_dir():
+    if is_url(p):
+        return p if p.endswith(".parquet") else join_location(p, default_file)
+    if Path(p).is_dir():
         return str(Path(p) / default_file)
     return p
 
 
+def location_parent(path: str | Path) -> str:
+    """The folder or URL prefix holding a file (a manifest's dataset root)."""
+    p = str(path)
+    if is_url(p):
+        return p.rstrip("/").rsplit("/", 1)[0]
+    return str(Path(p).resolve().parent)
+
+
 def read_manifest(path: str | Path) -> pa.Table:
-    """Read a manifest (or a mixture) parquet; ``path`` may be the file or its output directory."""
-    p = _resolve(path, MANIFEST_FILE)
-    if "://" not in p and not Path(p).exists():
+    """Read a manifest (or a mixture) parquet; ``path`` may be the file, its output directory or a URL."""
+    p = resolve_manifest(path)
+    if not is_url(p) and not Path(p).exists():
         raise FileNotFoundError(f"no manifest at {p} (run `datakit convert` first)")
-    return pq.read_table(p)
+    try:
+        return read_table_at(p)
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"no manifest at {p} (run `datakit convert` first): {exc}") from exc
 
 
 def manifest_metadata(path: str | Path) -> dict[str, str]:
-    p = _resolve(path, MANIFEST_FILE)
-    meta = pq.read_schema(p).metadata or {}
+    meta = read_schema_at(resolve_manifest(path)).metadata or {}
     return {k.decode(): v.decode() for k, v in meta.items()}
 
 
+def _read_optional_table(out: str | Path, name: str) -> list[dict]:
+    loc = _out_file(out, name)
+    if not is_url(loc):
+        return pq.read_table(loc).to_pylist() if Path(loc).exists() else []
+    try:
+        return read_table_at(loc).to_pylist()
+    except FileNotFoundError:
+        return []
+
+
 def read_failures(out: str | Path) -> list[dict]:
-    p = Path(out) / FAILURES_FILE
-    return pq.read_table(p).to_pylist() if p.exists() else []
+    return _read_optional_table(out, FAILURES_FILE)
 
 
 def read_excluded(out: str | Path) -> list[dict]:
-    p = Path(out) / EXCLUDED_FILE
-    return pq.read_table(p).to_pylist() if p.exists() else []
+    return _read_optional_table(out, EXCLUDED_FILE)
 
 
 def read_provenance(out: str | Path) -> dict:
-    p = Path(out) / PROVENANCE_FILE
-    return json.loads(p.read_text()) if p.exists() else {}
+    return read_json_at(_out_file(out, PROVENANCE_FILE)) or {}

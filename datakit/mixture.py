@@ -10,6 +10,14 @@ absolute path or URL of the dataset's output directory, which the row's ``shard`
 (w_d / N_d) and ``paper_samples`` (the paper's count, for reference). The spec and what happened to it
 (missing datasets, renormalisation) are kept in the parquet's schema metadata under ``mixture``.
 
+Locations. ``--root`` and ``--out`` may be local paths or object-store URLs (``s3://bucket/prefix``); both
+are read and written through ``datakit.storage``. ``build_mixture`` writes every ``root`` absolute: a local
+root as its resolved path, an object-store root as its full URL, so a mixture over ``s3://`` datasets reads
+the same on any machine that has the bucket's credentials, wherever the mixture file itself is kept. A
+reader also accepts a *relative* ``root`` (written by hand or by another tool) and resolves it against the
+folder or URL prefix that holds the mixture (``resolve_root``), for a mixture moved together with its
+datasets.
+
 An *epoch* of a mixture is ``epoch_size`` draws when the spec sets it, else the total number of samples
 sum_d N_d; "expected draws per epoch" of dataset d is then w_d * epoch_size. The trainer converts epochs to
 steps with the same number (``epoch_size_of``).
@@ -31,7 +39,16 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from datakit.manifest import MANIFEST_FILE, read_manifest
+from datakit.manifest import (
+    MANIFEST_FILE,
+    StoreFile,
+    location_parent,
+    read_manifest,
+    read_schema_at,
+    read_table_at,
+    write_table_at,
+)
+from datakit.storage import StoreError, is_url, join_location, open_store, split_location
 
 MIXTURE_FORMAT_VERSION = "1"
 MIXTURE_META_KEY = b"mixture"
@@ -179,19 +196,23 @@ def load_spec(path: str | Path) -> MixtureSpec:
 
 
 def _join(root: str, rel: str) -> str:
-    if "://" in root:
-        return root.rstrip("/") + "/" + rel
+    if is_url(root):
+        return join_location(root, rel)
     return str((Path(root) / rel).resolve())
 
 
 def _manifest_exists(dataset_dir: str) -> bool:
-    target = dataset_dir.rstrip("/") + "/" + MANIFEST_FILE
-    if "://" in target:
-        import fsspec
+    if is_url(dataset_dir):
+        return open_store(dataset_dir).exists(MANIFEST_FILE)
+    return (Path(dataset_dir) / MANIFEST_FILE).is_file()
 
-        fs, p = fsspec.core.url_to_fs(target)
-        return bool(fs.exists(p))
-    return Path(target).is_file()
+
+def resolve_root(root: str, mixture: str | Path) -> str:
+    """A row's dataset root as a location: URLs and absolute paths as they are; a relative root (a
+    mixture kept beside its datasets and moved with them) against the folder or prefix holding the mixture."""
+    if is_url(root) or os.path.isabs(root):
+        return root
+    return join_location(location_parent(mixture), root)
 
 
 @dataclass
@@ -238,7 +259,7 @@ def build_mixture(
         if not _manifest_exists(c.root):
             c.problem = f"no {MANIFEST_FILE} under {c.root}"
         else:
-            c.table = read_manifest(c.root.rstrip("/") + "/" + MANIFEST_FILE)
+            c.table = read_manifest(join_location(c.root, MANIFEST_FILE))
             if c.table.num_rows == 0:
                 c.problem = f"{c.root}/{MANIFEST_FILE} has no rows"
         comps.append(c)
@@ -302,20 +323,53 @@ def build_mixture(
         renormalised=renormalised,
     )
     table = table.replace_schema_metadata({MIXTURE_META_KEY: json.dumps(asdict(report)).encode()})
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".tmp-{os.getpid()}-{out.name}")
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, out)
-    return out
+    if not is_url(out):
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+    return write_table_at(out, table)
 
 
 # --- reading ----------------------------------------------------------------------------------------------------
 
 
+PARQUET_EXPECTED = "a parquet manifest or mixture (the output of `datakit convert` or `datakit mix`)"
+
+
+def _describe_file(path: str) -> str:
+    """What a local file that pyarrow cannot read looks like (size, text or binary, its first bytes)."""
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as f:
+            head = f.read(64)
+    except OSError as exc:
+        return f"unreadable ({exc.strerror or exc})"
+    if size == 0:
+        return "an empty file"
+    if head.startswith(b"PAR1"):
+        return f"a damaged or truncated parquet file ({size} bytes)"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return f"a binary file of {size} bytes starting {head[:8]!r}"
+    first = text.strip().splitlines()[0][:40] if text.strip() else ""
+    return f"a text file of {size} bytes starting {first!r}"
+
+
+def read_parquet_schema(path: str | Path, expected: str = PARQUET_EXPECTED) -> pa.Schema:
+    """The schema of a parquet file; a file that is not parquet is named and described ("a text file of 5 bytes
+    starting 'hello'"), never just pyarrow's "Parquet file size is 5 bytes"."""
+    p = str(path)
+    try:
+        return read_schema_at(p)
+    except (FileNotFoundError, StoreError):
+        raise
+    except (pa.ArrowInvalid, OSError) as exc:
+        what = _describe_file(p) if "://" not in p else f"unreadable as parquet ({exc})"
+        raise ValueError(f"{p}: {what}, not parquet; expected {expected}") from None
+
+
 def mixture_metadata(path: str | Path) -> dict[str, Any]:
     """The ``MixtureReport`` stored in a mixture parquet, as a dict ({} for a plain manifest)."""
-    meta = pq.read_schema(str(path)).metadata or {}
+    meta = read_parquet_schema(path).metadata or {}
     raw = meta.get(MIXTURE_META_KEY)
     return json.loads(raw) if raw else {}
 
@@ -325,13 +379,16 @@ def epoch_size_of(path: str | Path) -> int:
     meta = mixture_metadata(path)
     if meta.get("epoch_size"):
         return int(meta["epoch_size"])
+    if is_url(path):
+        store, key = split_location(path)
+        return pq.read_metadata(pa.PythonFile(StoreFile(store, key), mode="r")).num_rows
     return pq.read_metadata(str(path)).num_rows
 
 
 def summarize_mixture(path: str | Path) -> str:
     """Per dataset: samples, weight, per-sample probability, expected draws per epoch, converted vs paper count."""
     path = str(path)
-    table = pq.read_table(path, columns=["component", "weight", "prob"])
+    table = read_table_at(path, columns=["component", "weight", "prob"])
     meta = mixture_metadata(path)
     enc = pc.dictionary_encode(table.column("component")).combine_chunks()
     names = enc.dictionary.to_pylist()

@@ -27,6 +27,15 @@ from typing import Any
 from datakit.storage import StoreError, check_key
 
 _ENDPOINT_VARS = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL")
+_CONFIG_VARS = (
+    *_ENDPOINT_VARS,
+    "AWS_ACCESS_KEY_ID",
+    "AWS_SECRET_ACCESS_KEY",
+    "AWS_SESSION_TOKEN",
+    "AWS_DEFAULT_REGION",
+    "AWS_REGION",
+    "AWS_PROFILE",
+)
 
 
 class ObjectNotFoundError(StoreError, FileNotFoundError):
@@ -60,6 +69,30 @@ def endpoint_from_env() -> str | None:
     return None
 
 
+_CLIENTS: dict[tuple, Any] = {}
+_CLIENTS_LOCK = threading.Lock()
+
+
+def _filesystem():
+    """One s3fs filesystem per (process, configuration): building a client costs ~0.5 s (botocore loads
+    its service model), and every manifest, mixture and shard location opens a store. The configuration
+    (the standard environment) is part of the key, so changed credentials get a new client."""
+    key = (os.getpid(), *(os.environ.get(v) for v in _CONFIG_VARS))
+    with _CLIENTS_LOCK:
+        fs = _CLIENTS.get(key)
+        if fs is None:
+            import s3fs
+
+            for k in [k for k in _CLIENTS if k[0] != os.getpid()]:
+                del _CLIENTS[k]  # a forked child drops its parent's clients (their event loop is gone)
+            fs = _CLIENTS[key] = s3fs.S3FileSystem(
+                endpoint_url=endpoint_from_env(),
+                skip_instance_cache=True,  # never share a client across processes
+                use_listings_cache=False,  # a store is written while it is read: no stale listings
+            )
+        return fs
+
+
 class S3Store:
     """The objects under ``s3://bucket/prefix``; keys are relative to the prefix."""
 
@@ -88,13 +121,7 @@ class S3Store:
         if self._pid != os.getpid():
             with self._lock:
                 if self._pid != os.getpid():
-                    import s3fs
-
-                    self._fs = s3fs.S3FileSystem(
-                        endpoint_url=endpoint_from_env(),
-                        skip_instance_cache=True,  # never share a client across processes
-                        use_listings_cache=False,  # a store is written while it is read: no stale listings
-                    )
+                    self._fs = _filesystem()
                     self._pid = os.getpid()
         return self._fs
 

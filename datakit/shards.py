@@ -37,6 +37,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import threading
 import uuid
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -343,6 +344,7 @@ class ShardReader:
         self.capacity = capacity
         self._open: OrderedDict[tuple[str, str], tuple[Any, Any, Any]] = OrderedDict()
         self._versions: dict[str, int] = {}
+        self._lock = threading.RLock()  # the loader's read-ahead threads share one reader (datakit.prefetch)
 
     def _url(self, key: str) -> str:
         return self.store.join(key) if self.store is not None else self.root.rstrip("/") + "/" + key
@@ -386,18 +388,19 @@ class ShardReader:
     def arrays(self, shard: str, group: str) -> tuple[Any, Any, Any]:
         """(image, points, mask) array objects of one group (``DirectArray`` or zarr arrays)."""
         key = _check_location(shard, group)
-        arrs = self._open.get((key, group))
-        if arrs is None:
-            self.format_version(shard)
-            arrs = self._open_arrays(key, group)
-            self._open[(key, group)] = arrs
-            while len(self._open) > self.capacity:
-                _, old = self._open.popitem(last=False)
-                for a in old:
-                    if isinstance(a, DirectArray):
-                        a.close()
-        else:
-            self._open.move_to_end((key, group))
+        with self._lock:
+            arrs = self._open.get((key, group))
+            if arrs is None:
+                self.format_version(shard)
+                arrs = self._open_arrays(key, group)
+                self._open[(key, group)] = arrs
+                while len(self._open) > self.capacity:
+                    _, old = self._open.popitem(last=False)
+                    for a in old:
+                        if isinstance(a, DirectArray):
+                            a.close()
+            else:
+                self._open.move_to_end((key, group))
         return arrs
 
     def read(self, shard: str, group: str, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -216,7 +216,8 @@ def publish_shard(store: Store, local_dir: str | os.PathLike, key_prefix: str, t
 
     base = Path(local_dir)
     files = sorted(p for p in base.rglob("*") if p.is_file())
-    keys = [f"{key_prefix.rstrip('/')}/{p.relative_to(base).as_posix()}" for p in files]
+    head = f"{key_prefix.strip('/')}/" if key_prefix.strip("/") else ""
+    keys = [check_key(head + p.relative_to(base).as_posix()) for p in files]
     if isinstance(store, LocalStore):
         for p, k in zip(files, keys):
             store.write_bytes(k, p.read_bytes())

@@ -71,12 +71,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from datakit.augment import DEFAULT_TRAIN_PRESET, AugmentConfig, augment_into, sample_rng
-from datakit.manifest import MANIFEST_FILE
+from datakit.prefetch import ReadAhead
 from datakit.shards import MASK_SKY, MASK_VALID, DirectArray, ShardCache  # noqa: F401 - re-exported
 
 log = logging.getLogger("datakit.stream")
@@ -141,9 +140,9 @@ class RowIndex:
 
 def load_rows(source: str | Path) -> RowIndex:
     """Read a mixture parquet, a manifest parquet or a conversion output directory into a ``RowIndex``."""
-    p = str(source)
-    if "://" not in p and Path(p).is_dir():
-        p = str(Path(p) / MANIFEST_FILE)
+    from datakit.manifest import read_table_at, resolve_manifest
+
+    p = resolve_manifest(source)  # a file, a conversion's directory, or a URL (s3://.../manifest.parquet)
     if "://" not in p and not Path(p).exists():
         raise FileNotFoundError(f"no manifest or mixture at {p}")
     from datakit.mixture import read_parquet_schema
@@ -155,12 +154,15 @@ def load_rows(source: str | Path) -> RowIndex:
         raise ValueError(f"{p}: not a manifest or mixture (lacks columns {sorted(need - names)})")
     is_mixture = "weight" in names
     cols = sorted(need | ({"root", "component", "weight"} if is_mixture else set()))
-    table = pq.read_table(p, columns=cols)
+    table = read_table_at(p, columns=cols)
     n = table.num_rows
     if n == 0:
         raise ValueError(f"{p}: has no rows")
     if is_mixture:
+        from datakit.mixture import resolve_root
+
         root_code, roots = _encode(table.column("root"))
+        roots = [resolve_root(r, p) for r in roots]  # relative roots: against the mixture's location
         comp_code, comps = _encode(table.column("component"))
         wcol = table.column("weight").to_numpy()
         weights = np.zeros(len(comps))
@@ -305,6 +307,7 @@ class PointMapStream(IterableDataset):
         epoch_size: int | None = None,
         max_retries: int = 16,
         shard_cache: int = 64,
+        prefetch: int | None = None,
     ) -> None:
         super().__init__()
         if resolution <= 0 or batch_size <= 0:
@@ -320,6 +323,9 @@ class PointMapStream(IterableDataset):
         self.steps = steps
         self.max_retries = max_retries
         self.shard_cache = shard_cache
+        # batches read ahead per worker (datakit.prefetch); default: 2 from an object store, 0 from local disk
+        self.prefetch = int(prefetch) if prefetch is not None else (2 if "://" in self.source else 0)
+        self._ahead: ReadAhead | None = None
         if not self.train:
             self.augment = AugmentConfig.preset("none")
         elif augment is None or isinstance(augment, str):
@@ -439,7 +445,7 @@ class PointMapStream(IterableDataset):
     def __getstate__(self) -> dict[str, Any]:
         # spawned workers get the index and the position, never open files or caches
         state = dict(self.__dict__)
-        state["_cache"], state["_sequence"] = None, None
+        state["_cache"], state["_sequence"], state["_ahead"] = None, None, None
         return state
 
     # -- iteration ---------------------------------------------------------------------------------------------
@@ -474,6 +480,7 @@ class PointMapStream(IterableDataset):
             self._step = 0  # a finished evaluation pass starts over when iterated again
         s = self._step + wid
         while end is None or s < end:
+            self._schedule_ahead(s, nworkers, end)
             batch = self.make_batch(s, worker=wid)
             if info is None:
                 self.observe(batch)
@@ -483,12 +490,8 @@ class PointMapStream(IterableDataset):
     def read_row(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The stored arrays of one row, checked against the manifest's size."""
         r = self.rows
-        image, points, mask = self._reader().read(
-            r.roots[r.root_code[row]],
-            r.shards[r.shard_code[row]],
-            r.groups[r.group_code[row]],
-            int(r.index[row]),
-        )
+        ahead = self._ahead if self.prefetch else None
+        image, points, mask = ahead.get(row) if ahead is not None else self._read_stored(row)
         h, w = int(r.height[row]), int(r.width[row])
         if image.shape != (h, w, 3) or points.shape != (h, w, 3) or mask.shape != (h, w):
             raise ValueError(
@@ -500,6 +503,27 @@ class PointMapStream(IterableDataset):
                 "contract takes uint8 image and mask and float16 or float32 points"
             )
         return image, points, mask
+
+    def _read_stored(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r = self.rows
+        return self._reader().read(
+            r.roots[r.root_code[row]], r.shards[r.shard_code[row]], r.groups[r.group_code[row]], int(r.index[row])
+        )
+
+    def _schedule_ahead(self, step: int, stride: int, end: int | None) -> None:
+        """Start reading the rows of this worker's batches ``step`` .. ``step + prefetch * stride``."""
+        if not self.prefetch:
+            return
+        if self._ahead is None or self._ahead._pid not in (-1, os.getpid()):
+            window = max(256, 4 * (self.prefetch + 1) * self.batch_size)
+            self._ahead = ReadAhead(self._read_stored, threads=min(16, 2 * self.batch_size), window=window)
+        seq = self.sequence()
+        for k in range(self.prefetch + 1):
+            t = step + k * stride
+            if end is not None and t >= end:
+                break
+            start, n = self.batch_positions(t)
+            self._ahead.schedule(zip(range(start, start + n), seq.rows_at(start, n).tolist()))
 
     def _read_or_substitute(self, position: int, row: int) -> tuple[int, tuple]:
         seq = self.sequence()
@@ -562,8 +586,8 @@ class PointMapStream(IterableDataset):
         return {
             "image": image_t,
             "points": points_t,
-            "valid": torch.from_numpy((msk & MASK_VALID) != 0),
-            "sky": torch.from_numpy((msk & MASK_SKY) != 0),
+            "valid": torch.from_numpy(_mask_bit(msk, MASK_VALID)),
+            "sky": torch.from_numpy(_mask_bit(msk, MASK_SKY)),
             "id": ids,
             "dataset": datasets,
             "step": step,
@@ -571,6 +595,13 @@ class PointMapStream(IterableDataset):
             "worker": worker,
             "pid": self._pid,
         }
+
+
+def _mask_bit(mask: np.ndarray, bit: int) -> np.ndarray:
+    """``(mask & bit) != 0`` as a bool array, 4x faster: the shifted bit is 0 or 1, which is a bool's byte."""
+    if bit & (bit - 1) or bit <= 0:
+        raise ValueError(f"mask bit {bit} is not a single bit")
+    return np.bitwise_and(np.right_shift(mask, bit.bit_length() - 1), 1).view(np.bool_)
 
 
 class _Unreadable(Exception):

@@ -1,0 +1,89 @@
+"""Streaming from the S3 server: the same batches, bit for bit, as from local disk (with read-ahead), and resume."""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+
+import pytest
+import torch
+
+from datakit.manifest import read_manifest
+from datakit.mixture import build_mixture, mixture_metadata, parse_spec, summarize_mixture
+from datakit.storage import open_store, publish_shard
+from datakit.stream import PointMapStream
+from tests.fixtures.shards import write_dataset
+
+pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create:UserWarning")
+
+SPEC = {"name": "s3mix", "datasets": [{"name": "alpha", "weight": 0.7}, {"name": "beta", "weight": 0.3}]}
+
+
+@pytest.fixture(scope="module")
+def uploaded(s3_server, tmp_path_factory) -> dict:
+    """Two small datasets on local disk and the same files uploaded under one S3 prefix."""
+    root = tmp_path_factory.mktemp("s3stream")
+    write_dataset(root / "alpha", "alpha", 14, shard_size=5)
+    write_dataset(root / "beta", "beta", 6, height=30, width=20, shard_size=4)
+    with pytest.MonkeyPatch.context() as mp:
+        for k, v in s3_server.env().items():
+            mp.setenv(k, v)
+        url = f"s3://{s3_server.bucket}/stream-{uuid.uuid4().hex[:8]}"
+        store = open_store(url)
+        for name in ("alpha", "beta"):
+            publish_shard(store, root / name, name)
+    return {"local": root, "url": url}
+
+
+def _take(stream: PointMapStream, n: int, workers: int = 0) -> list[dict]:
+    out = []
+    for b in stream.loader(num_workers=workers):
+        out.append(b)
+        if len(out) == n:
+            break
+    return out
+
+
+def _assert_same(a: list[dict], b: list[dict]) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert x["id"] == y["id"] and x["step"] == y["step"]
+        for key in ("image", "points", "valid", "sky"):
+            assert x[key].dtype == y[key].dtype and torch.equal(x[key], y[key]), key
+
+
+def test_mixture_at_s3_streams_bit_identical_to_local(uploaded, s3_env, tmp_path: Path) -> None:
+    spec = parse_spec(SPEC)
+    local_mix = build_mixture(spec, uploaded["local"], tmp_path / "mix.parquet")
+    s3_mix = build_mixture(spec, uploaded["url"], uploaded["url"] + "/mixes/s3mix.parquet")
+    assert str(s3_mix).startswith("s3://")
+    assert read_manifest(s3_mix).column("root").unique().to_pylist() == [
+        uploaded["url"] + "/alpha",
+        uploaded["url"] + "/beta",
+    ]  # absolute URLs: the mixture reads the same from anywhere
+    assert mixture_metadata(s3_mix)["counts"] == {"alpha": 14, "beta": 6}
+    assert "alpha" in summarize_mixture(s3_mix)
+
+    kw = dict(resolution=16, batch_size=4, seed=5, augment="stage2")
+    local = _take(PointMapStream(local_mix, prefetch=0, **kw), 6)
+    remote = PointMapStream(s3_mix, **kw)
+    assert remote.prefetch == 2  # read-ahead is on by default for a URL
+    _assert_same(local, _take(remote, 6))
+    assert remote._ahead is not None and remote._ahead.hits > 0  # the samples did come through read-ahead
+    _assert_same(
+        local, _take(PointMapStream(s3_mix, **kw), 6, workers=2)
+    )  # forked workers, each its own client
+
+    resumed = PointMapStream(s3_mix, **kw)
+    resumed.load_state_dict({**PointMapStream(s3_mix, **kw).state_dict(step=3)})
+    _assert_same(local[3:], _take(resumed, 3, workers=2))
+
+
+def test_manifest_url_streams_like_local(uploaded, s3_env) -> None:
+    kw = dict(resolution=12, batch_size=3, seed=1, train=False)
+    local = list(PointMapStream(uploaded["local"] / "beta", **kw).loader())
+    remote = list(PointMapStream(uploaded["url"] + "/beta/manifest.parquet", **kw).loader())
+    assert sum(len(b["id"]) for b in remote) == 6
+    _assert_same(local, remote)
+    # the output "directory" URL works as well as the file's
+    _assert_same(local, list(PointMapStream(uploaded["url"] + "/beta", **kw).loader()))
