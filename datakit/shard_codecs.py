@@ -6,8 +6,8 @@ raw PNGs. Both codecs here are lossless on what they are given (the float16 or f
 image); each is a zarr v3 array -> bytes codec, registered with zarr under its name so that zarr's own API
 reads the same stores, and decoded with plain numpy + numcodecs by ``datakit.shards``' direct reader.
 
-``datakit.pointmap`` (chunk (..., H, W, 3), float16 or float32). Per coordinate plane, the float bits are
-mapped to order-preserving integers (so values crossing zero stay close) and predicted:
+``datakit.pointmap`` (chunk (..., H, W, 3), float16 or float32). Per coordinate plane, the float bits (as
+unsigned integers of the same width) are predicted:
 
 * z from its left neighbour (piecewise-smooth surfaces);
 * x from ``z * rx[column]`` and y from ``z * ry[row]``: for a pinhole camera x / z depends on the column only
@@ -20,8 +20,8 @@ Residuals are zig-zag coded (small magnitude -> small unsigned) and compressed w
 for x and y (residuals of a rounding step: only the low bit planes carry anything), byte-shuffled for z.
 Measured: 111 kB against 1035 kB for format 1, 198 kB for plain delta + shuffle + zstd.
 
-``datakit.image`` (chunk (..., H, W, C), uint8): ``lossless`` = planar left-neighbour delta (wrapping uint8)
-+ zstd level 1 (446 kB; zstd level 3: 460 kB, cv2 PNG: 476 kB, WebP lossless: 392 kB at 100x the encode time);
+``datakit.image`` (chunk (..., H, W, C), uint8): ``lossless`` = left-neighbour delta per channel (wrapping
+uint8, in the interleaved layout: no transposes) + zstd level 1 (446 kB; zstd level 3: 460 kB, cv2 PNG: 476 kB, WebP lossless: 392 kB at 100x the encode time);
 ``jpeg:Q`` = opt-in lossy JPEG at quality Q (87 kB at Q = 95).
 """
 
@@ -52,19 +52,6 @@ class ChunkDecodeError(ValueError):
 # --- integer helpers ---------------------------------------------------------------------------------------
 
 
-def _to_ordered(bits: np.ndarray) -> np.ndarray:
-    """Float bit patterns -> integers in the floats' order (negative floats have all bits flipped)."""
-    n = bits.dtype.type(bits.dtype.itemsize * 8 - 1)
-    sign = bits.dtype.type(1) << n
-    return bits ^ ((np.zeros_like(bits) - (bits >> n)) | sign)
-
-
-def _from_ordered(u: np.ndarray) -> np.ndarray:
-    n = u.dtype.type(u.dtype.itemsize * 8 - 1)
-    sign = u.dtype.type(1) << n
-    return u ^ (((u >> n) - u.dtype.type(1)) | sign)
-
-
 def _zigzag(r: np.ndarray) -> np.ndarray:
     """Wrapping residual (unsigned) -> zig-zag (0, -1, 1, -2, ... -> 0, 1, 2, 3, ...)."""
     s = r.view(_INT[r.dtype.itemsize])
@@ -73,8 +60,13 @@ def _zigzag(r: np.ndarray) -> np.ndarray:
 
 
 def _unzigzag(z: np.ndarray) -> np.ndarray:
+    """Inverse of ``_zigzag``, in place on a writable ``z``."""
     one = z.dtype.type(1)
-    return (z >> one) ^ (np.zeros_like(z) - (z & one))
+    sign = z & one
+    np.negative(sign, out=sign)  # 0 or all ones (unsigned wrap)
+    z >>= one
+    z ^= sign
+    return z
 
 
 def _blosc(level: int, bit: bool):
@@ -87,11 +79,14 @@ def _blosc(level: int, bit: bool):
 
 
 def _ratios(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares x / z per column and y / z per row over the points with z != 0 (float32)."""
-    z64 = z.astype(np.float64)
+    """Least-squares x / z per column and y / z per row over the finite points with z != 0 (float32)."""
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(z) & (z != 0)
+    z64 = np.where(ok, z, 0.0).astype(np.float64)
+    x64, y64 = np.where(ok, x, 0.0).astype(np.float64), np.where(ok, y, 0.0).astype(np.float64)
     zz = z64 * z64
-    rx = (x * z64).sum(0) / np.maximum(zz.sum(0), 1e-300)
-    ry = (y * z64).sum(1) / np.maximum(zz.sum(1), 1e-300)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        rx = (x64 * z64).sum(0) / np.maximum(zz.sum(0), 1e-300)
+        ry = (y64 * z64).sum(1) / np.maximum(zz.sum(1), 1e-300)
     out = []
     for r in (rx, ry):
         r = np.nan_to_num(r, nan=0.0, posinf=0.0, neginf=0.0)
@@ -99,11 +94,11 @@ def _ratios(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np
     return out[0], out[1]
 
 
-def _predict(z: np.ndarray, ratio: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    """The ordered-integer prediction of x (ratio per column) or y (ratio per row, as a column vector)."""
+def _predict(z32: np.ndarray, ratio: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """The bits of the prediction of x (ratio per column) or y (ratio per row, as a column vector)."""
     with np.errstate(over="ignore", invalid="ignore"):
-        pred = (z.astype(np.float32) * ratio).astype(dtype)
-    return _to_ordered(pred.view(_UINT[dtype.itemsize]))
+        pred = (z32 * ratio).astype(dtype, copy=False)
+    return pred.view(_UINT[dtype.itemsize])
 
 
 def encode_points(chunk: np.ndarray, level: int = 3) -> bytes:
@@ -116,13 +111,14 @@ def encode_points(chunk: np.ndarray, level: int = 3) -> bytes:
         raise ValueError(f"{POINTMAP_CODEC}: one point map per chunk, got shape {chunk.shape}")
     planes = np.ascontiguousarray(chunk.reshape(h, w, 3).transpose(2, 0, 1)).astype(dtype.newbyteorder("="))
     x, y, z = planes
-    rx, ry = _ratios(x.astype(np.float64), y.astype(np.float64), z)
-    u = _to_ordered(planes.view(_UINT[dtype.itemsize]))
+    rx, ry = _ratios(x, y, z)
+    u = planes.view(_UINT[dtype.itemsize])
     dz = u[2].copy()
     dz[:, 1:] -= u[2][:, :-1]
+    z32 = z.astype(np.float32)
     streams = [
-        _blosc(level, True).encode(_zigzag(u[0] - _predict(z, rx[None, :], dtype))),
-        _blosc(level, True).encode(_zigzag(u[1] - _predict(z, ry[:, None], dtype))),
+        _blosc(level, True).encode(_zigzag(u[0] - _predict(z32, rx[None, :], dtype))),
+        _blosc(level, True).encode(_zigzag(u[1] - _predict(z32, ry[:, None], dtype))),
         _blosc(level, False).encode(_zigzag(dz)),
     ]
     parts = [
@@ -160,20 +156,27 @@ def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dty
     for _ in range(3):
         (n,) = struct.unpack_from("<I", buf, pos)
         pos += 4
-        raw = blosc.decode(buf[pos : pos + n])
+        # Blosc's 16-byte header holds the decoded size (uint32 LE at byte 4): check before decoding into ``arr``
+        nbytes = struct.unpack_from("<I", buf, pos + 4)[0] if n >= 16 else -1
+        if nbytes != h * w * itemsize:
+            raise ChunkDecodeError(
+                f"{POINTMAP_CODEC}: a plane holds {nbytes} bytes, expected {h * w * itemsize}"
+            )
+        arr = np.empty(h * w, ut)
+        blosc.decode(buf[pos : pos + n], out=arr)
         pos += n
-        arr = np.frombuffer(raw, ut)
         if arr.size != h * w:
             raise ChunkDecodeError(
                 f"{POINTMAP_CODEC}: a plane decodes to {arr.size} values, expected {h * w}"
             )
         res.append(_unzigzag(arr.reshape(h, w)))
-    uz = np.cumsum(res[2], axis=1, dtype=ut)
     fdt = np.dtype(_FLOAT[itemsize])
-    z = _from_ordered(uz).view(fdt)
-    x = _from_ordered(res[0] + _predict(z, rx[None, :], fdt)).view(fdt)
-    y = _from_ordered(res[1] + _predict(z, ry[:, None], fdt)).view(fdt)
-    out = np.stack([x, y, z], axis=-1)
+    out = np.empty((h, w, 3), fdt)
+    uo = out.view(ut)
+    np.cumsum(res[2], axis=1, dtype=ut, out=uo[..., 2])
+    z32 = out[..., 2].astype(np.float32)
+    np.add(res[0], _predict(z32, rx[None, :], fdt), out=uo[..., 0])
+    np.add(res[1], _predict(z32, ry[:, None], fdt), out=uo[..., 1])
     return out.astype(dtype, copy=False).reshape(shape)
 
 
@@ -226,9 +229,8 @@ def encode_image(chunk: np.ndarray, spec: ImageCodecSpec = ImageCodecSpec()) -> 
         return _IM_HEADER.pack(_IM_MAGIC, 1, spec.quality, h, w, c) + enc.tobytes()
     from numcodecs import Zstd
 
-    planes = np.ascontiguousarray(img.transpose(2, 0, 1))
-    d = planes.copy()
-    d[..., 1:] -= planes[..., :-1]
+    d = np.ascontiguousarray(img).copy()
+    d[:, 1:] -= img[:, :-1]
     return _IM_HEADER.pack(_IM_MAGIC, 0, 0, h, w, c) + bytes(Zstd(level=1).encode(d))
 
 
@@ -255,8 +257,7 @@ def decode_image(buf: bytes | memoryview, shape: tuple[int, ...]) -> np.ndarray:
     raw = np.frombuffer(Zstd().decode(payload), np.uint8)
     if raw.size != h * w * c:
         raise ChunkDecodeError(f"{IMAGE_CODEC}: chunk decodes to {raw.size} bytes, expected {h * w * c}")
-    planes = np.cumsum(raw.reshape(c, h, w), axis=2, dtype=np.uint8)
-    return np.ascontiguousarray(planes.transpose(1, 2, 0)).reshape(shape)
+    return np.cumsum(raw.reshape(h, w, c), axis=1, dtype=np.uint8).reshape(shape)
 
 
 # --- zarr v3 codecs ----------------------------------------------------------------------------------------
