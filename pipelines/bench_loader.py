@@ -7,7 +7,7 @@ OmniWorld-Game / Synscapes) it times, in this one process (= one DataLoader work
 * no augmentation: the same rows through ``PointMapStream`` with the evaluation transform (shorter side to S,
   centre crop) and batch assembly into the float32 tensors of the batch contract;
 * full augmentation: the paper's stage-1 (256) / stage-2 (512) geometric and photometric augmentation;
-* for reference, the same reads through zarr's API (``datakit.shards.ShardReader``), which the loader's
+* for reference, the same reads through zarr's API (``ShardReader(direct=False)``), which the loader's
   direct shard reader replaces, and optionally (``--loader-workers N``) the full pipeline through a
   ``DataLoader`` with N worker processes (reported per process, IPC included).
 
@@ -110,7 +110,7 @@ def bench_resolution(
         return go
 
     def zarr_reads() -> None:
-        reader = ShardReader(r.roots[0])
+        reader = ShardReader(r.roots[0], direct=False)  # zarr's own API: the reference
         for row in rows:
             reader.read_arrays(r.shards[r.shard_code[row]], r.groups[r.group_code[row]], int(r.index[row]))
 
