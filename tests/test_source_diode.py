@@ -88,3 +88,23 @@ def test_failures_land_in_failures_parquet(tmp_path):
     reasons = {f["id"].split("/")[-1]: f["reason"] for f in read_failures(out)}
     assert f"{stem}_depth.npy" in reasons[stem]
     assert f"{MISSING}.png" in reasons[MISSING]
+
+
+def test_depth_npy_contract(tmp_path):
+    """A uint16 .npy or one with overwritten data bytes fails naming the file (datakit.arrayspec)."""
+    from datakit.codecs import CodecError
+
+    info = write_diode(tmp_path)
+    src = _src(tmp_path, info["split"])
+    ref = next(r for r in src.discover().refs if r.frame != MISSING)
+    path = tmp_path / ref.file("depth")
+    good = np.load(path)
+    np.save(path, (good * 1000).astype(np.uint16))
+    with pytest.raises(CodecError, match="DIODE depth: dtype uint16 is not float"):
+        src.load(ref)
+    np.save(path, good)
+    data = bytearray(path.read_bytes())
+    data[-64:-32] = b"\xde\xad\xbe\xef" * 8
+    path.write_bytes(bytes(data))
+    with pytest.raises(CodecError, match="8 of .* values lie outside the plausible"):
+        src.load(ref)

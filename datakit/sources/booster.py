@@ -29,6 +29,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_npy, read_png_rgb, read_png_u8
 from datakit.schema import Sample
 from datakit.sources import register
@@ -45,6 +46,17 @@ from datakit.sources._benchmarks import (
 from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
 
 CALIB = "calib_00-02.xml"
+
+
+DISP_SPEC = ArraySpec(  # the dataset's encoding, checked after every decode (datakit.arrayspec)
+    "Booster disparity",
+    kinds="f",
+    ndim=(2, 3),
+    channels=(1,),
+    finite_range=(0.0, 1e5),
+    nan_ok=True,
+    doc="float32 disparity in pixels of the ~4112-px-wide image, 0 = no ground truth",
+)
 
 
 @dataclass
@@ -161,7 +173,7 @@ class BoosterSource(Source):
         o = self.options
         image = read_png_rgb(self.path(ref.file("rgb")))
         disp_path = self.path(ref.file("disparity"))
-        disp = np.asarray(read_npy(disp_path), dtype=np.float64)
+        disp = np.asarray(DISP_SPEC.check(disp_path, read_npy(disp_path)), dtype=np.float64)
         if disp.ndim == 3 and disp.shape[2] == 1:
             disp = disp[..., 0]
         if disp.ndim != 2:

@@ -28,6 +28,7 @@ from typing import Literal
 
 import numpy as np
 
+from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_npy, read_png_rgb
 from datakit.schema import Sample
 from datakit.sources import register
@@ -45,6 +46,17 @@ from datakit.sources._benchmarks import (
 from datakit.sources.base import FINITE, POSITIVE, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
 
 DOMAINS = ("indoors", "outdoor")
+
+
+DEPTH_SPEC = ArraySpec(  # the devkit's encoding, checked after every decode (datakit.arrayspec)
+    "DIODE depth",
+    kinds="f",
+    ndim=(2, 3),
+    channels=(1,),
+    finite_range=(1e-3, 1e4),
+    nan_ok=True,
+    doc="float32 metres (H, W, 1), 0 = no laser return, at most ~350 m",
+)
 
 
 @dataclass
@@ -121,7 +133,7 @@ class DiodeSource(Source):
         o = self.options
         image = read_png_rgb(self.path(ref.file("rgb")))
         depth_path, mask_path = self.path(ref.file("depth")), self.path(ref.file("mask"))
-        depth = np.asarray(read_npy(depth_path), dtype=np.float64)
+        depth = np.asarray(DEPTH_SPEC.check(depth_path, read_npy(depth_path)), dtype=np.float64)
         if depth.ndim == 3 and depth.shape[2] == 1:
             depth = depth[..., 0]
         if depth.ndim != 2:
