@@ -205,3 +205,12 @@ def test_depth_contract_refuses_implausible_depth(tmp_path):
     write_png_u16(tmp_path / ref.file("depth"), depth)
     with pytest.raises(CodecError, match="1 of 960 values lie outside the plausible 0.001..20"):
         _src(tmp_path, info["split"]).load(ref)
+
+
+def test_directory_in_place_of_the_labeled_mat(tmp_path):
+    info = write_nyuv2_mat(tmp_path, listed=(1,), beyond=())
+    (tmp_path / "nyu_depth_v2_labeled.mat").unlink()
+    (tmp_path / "nyu_depth_v2_labeled.mat").mkdir()
+    src = _src(tmp_path, info["split"], layout="mat")
+    with pytest.raises(ValueError, match="nyu_depth_v2_labeled.mat: is a directory, expected a file"):
+        src.load(src.discover().refs[0])

@@ -49,7 +49,7 @@ import h5py
 import numpy as np
 
 from datakit.arrayspec import ArraySpec
-from datakit.codecs import read_mat, read_png_rgb, read_png_u16
+from datakit.codecs import read_mat, read_png_rgb, read_png_u16, require_file
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
@@ -128,8 +128,7 @@ def _same_scene(a: str, b: str) -> bool:
 
 
 def _open_mat(path: Path) -> h5py.File:
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: file not found")
+    require_file(path)  # names the real cause: missing, a directory, a dangling link
     try:
         return h5py.File(path, "r")
     except OSError as e:
