@@ -62,7 +62,8 @@ from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Discovery, SampleRef, Source
 
-ARCHIVE_HW = {"GTAV_540": (540, 960), "GTAV_720": (720, 1280), "GTAV_1080": (1080, 1920)}  # FIRM (DeepMVS)
+# FIRM (DeepMVS); only a grouping hint for shards (old GTAV_540 downloads may hold 810-px-wide images)
+ARCHIVE_HW = {"GTAV_540": (540, 960), "GTAV_720": (720, 1280), "GTAV_1080": (1080, 1920)}
 DEPTH_SPEC = ArraySpec(
     "MVS-Synth depth",
     kinds="f",
