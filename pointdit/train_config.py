@@ -3,6 +3,10 @@
 Every knob is a plain field (nanoGPT style). The learning rate is derived, never typed in: lr = blr x global
 batch / 256 (JiT / the paper's appendix A.3), with a per-iteration linear warm-up over ``warmup_epochs``.
 One epoch is ``data.epoch_size`` samples when set, else the number of samples in the training source.
+
+Every field states its type and allowed values once (``pointdit.fieldcheck``); ``load_config`` and
+``TrainConfig.validate`` check the whole tree, and the model it describes, before any work starts, so a bad
+value is one line naming the field, the value and what is allowed, never a traceback after the first step.
 """
 
 from __future__ import annotations
@@ -10,17 +14,33 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any
 
 import yaml
 
+from pointdit.fieldcheck import Rule, build, check_dataclass, checked
 from pointdit.flow import FlowConfig
+
+# FlowConfig lives with the flow; its allowed values are stated here, where configs are read.
+FLOW_RULES: dict[type, dict[str, Rule]] = {
+    FlowConfig: {
+        "p_std": Rule(gt=0),
+        "p_zero": Rule(ge=0, le=1),
+        "t_eps": Rule(gt=0, lt=1),
+        "rel_weight": Rule(ge=0),
+        "rel_xi": Rule(gt=0),
+        "prediction": Rule(choices=("x", "v")),
+        "loss_space": Rule(choices=("x", "v")),
+        "noise_scale": Rule(gt=0),
+    }
+}
+AUGMENT_PRESETS = ("stage1", "stage2", "none")
 
 
 @dataclass
 class ModelSection:
-    name: str = "tiny"  # B | L | H | tiny (pointdit.configs)
-    resolution: int = 64
+    name: str = "tiny"  # B | L | H | tiny (pointdit.configs; checked in TrainConfig.validate)
+    resolution: int = checked(64, ge=1)
     encoder_weights: str | None = None  # local DINOv3 directory (save_pretrained layout); never downloaded
     overrides: dict[str, Any] = field(default_factory=dict)  # any ModelConfig field
 
@@ -28,27 +48,27 @@ class ModelSection:
 @dataclass
 class DataSection:
     source: str = ""  # mixture parquet (datakit mix) or one dataset's manifest.parquet / output dir
-    global_batch: int = 16  # summed over ranks; per-rank batch = global_batch / world_size
-    num_workers: int = 0
-    augment: str = "stage2"  # stage1 | stage2 | none
-    epoch_size: int | None = None  # samples per epoch; None = samples in the source
+    global_batch: int = checked(16, ge=1)  # summed over ranks; per-rank batch = global_batch / world_size
+    num_workers: int = checked(0, ge=0)
+    augment: str = checked("stage2", choices=AUGMENT_PRESETS)
+    epoch_size: int | None = checked(None, ge=1)  # samples per epoch; None = samples in the source
 
 
 @dataclass
 class OptimSection:
-    blr: float = 5e-5  # base lr per 256 samples
-    warmup_epochs: float = 5.0
-    epochs: float = 30.0
-    betas: tuple[float, float] = (0.9, 0.95)
-    weight_decay: float = 0.0
-    grad_clip: float | None = None  # JiT uses none
-    ema_decays: tuple[float, float] = (0.9999, 0.9996)
+    blr: float = checked(5e-5, gt=0)  # base lr per 256 samples
+    warmup_epochs: float = checked(5.0, ge=0)
+    epochs: float = checked(30.0, gt=0)
+    betas: tuple[float, float] = checked((0.9, 0.95), ge=0, lt=1)
+    weight_decay: float = checked(0.0, ge=0)
+    grad_clip: float | None = checked(None, gt=0)  # JiT uses none
+    ema_decays: tuple[float, float] = checked((0.9999, 0.9996), ge=0, lt=1)
 
 
 @dataclass
 class LogSection:
-    every: int = 10  # steps between JSONL / TensorBoard scalars
-    image_every: int = 200  # steps between prediction pictures (0 = never)
+    every: int = checked(10, ge=1)  # steps between JSONL / TensorBoard scalars
+    image_every: int = checked(200, ge=0)  # steps between prediction pictures (0 = never)
     tensorboard: bool = True
     progress: bool = True
 
@@ -56,15 +76,15 @@ class LogSection:
 @dataclass
 class RunSection:
     out: str = "runs/tiny"
-    seed: int = 0
-    max_steps: int | None = None  # bound the run (default: epochs x steps per epoch)
-    checkpoint_every: int = 500
-    keep_checkpoints: int = 3  # step_*.pt files kept besides last.pt (0 = keep all)
+    seed: int = checked(0, ge=0)
+    max_steps: int | None = checked(None, ge=1)  # bound the run (default: epochs x steps per epoch)
+    checkpoint_every: int = checked(500, ge=1)
+    keep_checkpoints: int = checked(3, ge=0)  # step_*.pt files kept besides last.pt (0 = keep all)
     init_from: str | None = None  # stage-1 checkpoint to start stage 2 from (weights only, pos-embed adapted)
-    device: str = "auto"  # auto | cpu | cuda
-    precision: str = "bf16"  # bf16 autocast on CUDA; CPU always runs fp32
+    device: str = checked("auto", choices=("auto", "cpu", "cuda"))
+    precision: str = checked("bf16", choices=("bf16", "fp32"))  # bf16 autocast on CUDA; CPU always fp32
     compile: bool = False
-    parallel: str = "ddp"  # ddp | fsdp (see pointdit.distributed for when FSDP is needed)
+    parallel: str = checked("ddp", choices=("ddp", "fsdp"))  # pointdit.distributed: when FSDP is needed
 
 
 @dataclass
@@ -81,7 +101,31 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        return _build(cls, d, "config")
+        cfg = build(cls, d, "", FLOW_RULES)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> TrainConfig:
+        """Every field against its type and rule, then the model the config describes (a preset name, the
+        overrides, a resolution its patch size divides): all before anything is built or written."""
+        check_dataclass(self, "", FLOW_RULES)
+        self.model_config()
+        return self
+
+    def model_config(self):
+        """The ModelConfig this config trains (``allow_random_encoder`` is the trainer's, not the model's)."""
+        from pointdit.configs import config_names, get_config
+
+        m = self.model
+        if m.name not in config_names():
+            raise ValueError(f"model.name={m.name!r}: expected one of {', '.join(map(repr, config_names()))}")
+        overrides = {k: v for k, v in m.overrides.items() if k != "allow_random_encoder"}
+        try:
+            return get_config(m.name, resolution=m.resolution, **overrides)
+        except (TypeError, ValueError, KeyError) as exc:
+            raise ValueError(
+                f"model (name={m.name!r}, resolution={m.resolution}, overrides={overrides}): {exc}"
+            ) from None
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(yaml.safe_dump(_plain(self.to_dict()), sort_keys=False))
@@ -95,71 +139,72 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def _build(cls: type, d: dict[str, Any], where: str) -> Any:
-    if not isinstance(d, dict):
-        raise ValueError(f"{where}: expected a mapping, got {type(d).__name__}")
-    hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}; known: {sorted(names)}")
-    kwargs = {}
-    for key, value in d.items():
-        typ = hints[key]
-        if dataclasses.is_dataclass(typ):
-            kwargs[key] = _build(typ, value or {}, f"{where}.{key}")
-        else:
-            kwargs[key] = _coerce(value, typ, f"{where}.{key}")
-    return cls(**kwargs)
-
-
-def _coerce(value: Any, typ: Any, where: str) -> Any:
-    """Make YAML scalars fit the field type (YAML reads ``1e-4`` as a string, for one)."""
-    args = getattr(typ, "__args__", ())
-    if value is None:
-        return None
-    if type(None) in args:  # Optional[X]
-        inner = [a for a in args if a is not type(None)]
-        return _coerce(value, inner[0], where) if len(inner) == 1 else value
+def _read_yaml(p: Path) -> dict[str, Any]:
+    """A config file as a mapping; one-line errors for a missing, unreadable, malformed or non-mapping file."""
+    if not p.is_file():
+        raise FileNotFoundError(f"no config file {p}" + (" (it is a directory)" if p.is_dir() else ""))
     try:
-        if typ is float and isinstance(value, (int, float, str)) and not isinstance(value, bool):
-            return float(value)
-        if typ is int and isinstance(value, (int, str)) and not isinstance(value, bool):
-            return int(value)
-        if typ is bool and isinstance(value, str):
-            if value.lower() in ("true", "yes", "1", "on"):
-                return True
-            if value.lower() in ("false", "no", "0", "off"):
-                return False
-            raise ValueError(value)
-    except ValueError as exc:
-        raise ValueError(f"{where}: cannot read {value!r} as {typ.__name__}") from exc
-    if getattr(typ, "__origin__", None) is tuple and isinstance(value, (list, tuple)):
-        elem = args[0] if args else Any
-        return tuple(_coerce(v, elem, where) if elem in (int, float) else v for v in value)
-    return value
+        data = yaml.safe_load(p.read_text())
+    except UnicodeDecodeError:
+        raise ValueError(f"config {p}: not a text file (expected a YAML mapping of sections)") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ValueError(f"config {p}: not valid YAML: {problem}{where}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(
+            f"config {p}: expected a mapping of sections ({', '.join(_sections())}), got a {type(data).__name__}"
+        )
+    return data
+
+
+def _sections() -> list[str]:
+    return [f.name for f in dataclasses.fields(TrainConfig)]
+
+
+def _load_tree(p: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    data = _read_yaml(p)
+    if "base" in data:  # recipes may inherit from another file in the same folder
+        base = data.pop("base")
+        if not isinstance(base, str) or not base:
+            raise ValueError(f"config {p}: base={base!r}: expected the file name of another recipe")
+        bp = (p.parent / base).resolve()
+        if bp in seen or bp == p.resolve():
+            raise ValueError(
+                f"config {p}: base={base!r} makes a cycle ({' -> '.join(map(str, (*seen, bp)))})"
+            )
+        data = _merge(_load_tree(bp, (*seen, p.resolve())), data)
+    return data
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
-    """YAML file (optional) then ``section.field=value`` overrides (values parsed as YAML scalars)."""
-    data: dict[str, Any] = {}
-    if path:
-        p = Path(path)
-        if not p.exists():
-            raise FileNotFoundError(f"no config file {p}")
-        data = yaml.safe_load(p.read_text()) or {}
-        if "base" in data:  # recipes may inherit from another file in the same folder
-            base = load_config(p.parent / data.pop("base")).to_dict()
-            data = _merge(base, data)
+    """YAML file (optional) then ``section.field=value`` overrides (values parsed as YAML scalars); the
+    result is checked as a whole (``TrainConfig.validate``)."""
+    data: dict[str, Any] = _load_tree(Path(path)) if path else {}
     for item in overrides or []:
         if "=" not in item:
             raise ValueError(f"override {item!r} is not section.field=value")
         dotted, raw = item.split("=", 1)
         keys = dotted.strip().split(".")
+        if not all(keys):
+            raise ValueError(f"override {item!r}: {dotted.strip()!r} is not a section.field name")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            problem = getattr(exc, "problem", None) or "malformed"
+            raise ValueError(f"override {item!r}: the value is not valid YAML ({problem})") from None
         node = data
-        for k in keys[:-1]:
+        for i, k in enumerate(keys[:-1]):
             node = node.setdefault(k, {})
-        node[keys[-1]] = yaml.safe_load(raw)
+            if node is None:
+                node = data[k] = {}
+            if not isinstance(node, dict):
+                name = ".".join(keys[: i + 1])
+                raise ValueError(f"override {item!r}: {name} is a value ({node!r}), not a section")
+        node[keys[-1]] = value
     return TrainConfig.from_dict(data)
 
 
