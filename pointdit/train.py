@@ -20,7 +20,6 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -102,21 +101,6 @@ class TrainResult:
     skipped: int
 
 
-def _rng_state() -> dict[str, Any]:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
 def build_stream(cfg: TrainConfig, info: DistInfo, train: bool = True):
     from datakit.augment import AugmentConfig
     from datakit.stream import PointMapStream
@@ -171,6 +155,7 @@ def init_from_stage1(model: PointDiT, path: str) -> int:
 
 
 def train(cfg: TrainConfig, resume: bool = False) -> TrainResult:
+    cfg.validate()  # the whole config, before a process group, a model or a file exists
     info = init_distributed(cfg.run.device)
     try:
         return _train(cfg, info, resume)
@@ -184,9 +169,8 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
         # Adam drives tiny updates into denormal floats, which x86 CPUs process ~100x slower: flush them.
         torch.set_flush_denormal(True)
     run_dir = Path(cfg.run.out)
-    if info.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        cfg.save(run_dir / "config.yaml")
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"run.out={str(run_dir)!r}: expected a run directory, but it is a file")
     torch.manual_seed(cfg.run.seed)
     np.random.seed(cfg.run.seed % (2**32))
     random.seed(cfg.run.seed)
@@ -212,6 +196,13 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
     stream = build_stream(cfg, info)
     steps_per_epoch = max(1, math.ceil(stream.epoch_size / cfg.data.global_batch))
     total_steps = cfg.run.max_steps or int(cfg.optim.epochs * steps_per_epoch)
+    if info.is_main:  # written only now: a bad source, model or init_from has failed before this point
+        run_dir.mkdir(parents=True, exist_ok=True)
+        cfg.save(run_dir / "config.yaml")
+        stale = ckpt.remove_stale_temps(run_dir)
+        if stale:
+            mb = sum(size for _, size in stale) / 2**20
+            print(f"removed {len(stale)} temporary checkpoint file(s) left by killed saves ({mb:.1f} MiB)")
 
     step = 0
     if resume:
@@ -232,7 +223,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
             ema2.load_state_dict(state["ema2"])
             step = int(state["step"])
             stream.load_state_dict(state["loader"])
-            _set_rng_state(state["rng"])
+            ckpt.set_rng_state(state["rng"])
             if info.is_main:
                 print(f"resumed from {found} at step {step}")
         elif info.is_main:
@@ -250,7 +241,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
         pin_memory=device.type == "cuda",
         prefetch_factor=4 if cfg.data.num_workers else None,
     )
-    logger = _Logger(run_dir, cfg, info) if info.is_main else None
+    logger = _Logger(run_dir, cfg, info, start_step=step) if info.is_main else None
     flops = flops_breakdown(model.config, cfg.model.resolution)["train"]
     losses_t: list[torch.Tensor] = []
     skipped = 0
@@ -356,7 +347,7 @@ def _save(run_dir, cfg, info, model, ema1, ema2, optimizer, step, stream, fsdp_r
             "optimizer": optim,
             "step": step,
             "loader": {**stream.state_dict(), "step": step},
-            "rng": _rng_state(),
+            "rng": ckpt.rng_state(),
             "config": cfg.to_dict(),
             "model_config": unwrap(model).config.to_dict(),
         }
@@ -398,18 +389,46 @@ def _progress(total: int, start: int, enabled: bool):
     return tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
 
 
+def truncate_log(path: Path, step: int) -> int:
+    """Keep the rows of ``path`` (JSON lines) up to ``step``, the step this run continues from.
+
+    A run killed after its last checkpoint logged steps that its resume computes again (bit-identically):
+    dropping them leaves one row per step, as an uninterrupted run writes, instead of duplicates to explain.
+    A torn last line (a kill mid-write) goes too. Rewritten atomically; returns the rows dropped."""
+    if not path.exists():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text().splitlines():
+        try:
+            row_step = json.loads(line)["step"]
+        except (ValueError, KeyError, TypeError):
+            dropped += 1
+            continue
+        if isinstance(row_step, int) and row_step <= step:
+            kept.append(line)
+        else:
+            dropped += 1
+    if dropped:
+        tmp = path.with_name(f".tmp-{path.name}")
+        tmp.write_text("".join(f"{line}\n" for line in kept))
+        tmp.replace(path)
+    return dropped
+
+
 class _Logger:
     """JSONL log + TensorBoard scalars + prediction pictures, on rank 0 only."""
 
-    def __init__(self, run_dir: Path, cfg: TrainConfig, info: DistInfo) -> None:
+    def __init__(self, run_dir: Path, cfg: TrainConfig, info: DistInfo, start_step: int = 0) -> None:
         self.run_dir = run_dir
+        truncate_log(run_dir / "log.jsonl", start_step)
         self.jsonl = open(run_dir / "log.jsonl", "a")  # noqa: SIM115 - closed in close()
         self.tb = None
         if cfg.log.tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
 
-                self.tb = SummaryWriter(str(run_dir / "tb"))
+                # hides the events a killed run logged past the checkpoint, as log.jsonl drops them
+                self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start_step + 1)
             except ImportError:  # tensorboard is a dependency, but keep training if it is missing
                 self.tb = None
         self.pictures = run_dir / "pictures"
