@@ -440,3 +440,22 @@ def test_missing_camera_table_is_a_clear_error(tmp_path):
     write_camera_csv(elsewhere, [camera_row("ai_001_001", CAMERAS["ai_001_001"])])
     assert len(_source(tmp_path, camera_csv=str(elsewhere)).discover().refs) == 1
     assert len(_source(tmp_path, camera_csv="meta/cams.csv").discover().refs) == 1
+
+
+def test_depth_contract_catches_bytes_hdf5_cannot(tree):
+    """Uncompressed HDF5 data has no checksum: overwritten depth bytes read back fine, and the depth contract
+    (datakit.arrayspec) refuses the implausible values naming the file."""
+    from datakit.codecs import CodecError
+
+    root, _ = tree
+    src = _source(root)
+    ref = next(r for r in src.discover().refs if r.id == "ai_001_001/cam_00/0000")
+    depth_path = root / ref.file("depth")
+    depth = read_hdf5(depth_path).astype(np.float16)
+    depth[3, 2:10] = np.frombuffer(b"\xde\xad\xbe\xef" * 4, dtype=np.float16)  # 16 garbage bytes
+    write_hdf5(depth_path, depth, compression=None)
+    with pytest.raises(
+        CodecError, match="Hypersim depth_meters: 8 of 1320 values lie outside the plausible"
+    ) as e:
+        src.load(ref)
+    assert str(depth_path) in str(e.value)

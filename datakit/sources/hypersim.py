@@ -63,6 +63,7 @@ from typing import Literal
 
 import numpy as np
 
+from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_hdf5
 from datakit.geometry import points_from_rays, rays_from_matrix
 from datakit.schema import Sample
@@ -90,6 +91,12 @@ TONEMAP_PERCENTILE = 90.0
 TONEMAP_TARGET = 0.8
 TONEMAP_GAMMA = 1.0 / 2.2
 TONEMAP_EPS = 1e-4
+DEPTH_SPEC = ArraySpec(  # checked after every decode (datakit.arrayspec); HDF5 data has no checksum
+    "Hypersim depth_meters",
+    finite_range=(1e-4, 1e5),
+    nan_ok=True,
+    doc="float16 ray distance in metres, NaN = no geometry",
+)
 
 
 # fmt: off
@@ -406,7 +413,7 @@ Scene folders may also sit one level down (<src>/<any>/ai_VVV_NNN/), as unzipped
         opts = self.options
         cam = self._camera(ref)
         depth_path = self.path(ref.file("depth"))
-        depth = read_hdf5(depth_path).astype(np.float32)
+        depth = DEPTH_SPEC.check(depth_path, read_hdf5(depth_path)).astype(np.float32)
         if depth.shape != (cam.height, cam.width):
             raise ValueError(
                 f"{depth_path}: depth shape {depth.shape}, camera table says {(cam.height, cam.width)} for {ref.scene}"
