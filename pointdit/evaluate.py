@@ -175,8 +175,9 @@ def resolve_benchmarks(mixture: str, root: str | None) -> list[Benchmark]:
     import pyarrow.parquet as pq
 
     from datakit.manifest import manifest_metadata
+    from datakit.mixture import read_parquet_schema
 
-    schema = pq.read_schema(manifest)
+    schema = read_parquet_schema(manifest)  # names and describes a file that is not parquet
     if "component" in schema.names:  # a mixture: one benchmark per component, in order of appearance
         comps = pq.read_table(manifest, columns=["component"]).column("component").to_pylist()
         return [Benchmark(c, manifest, c in BF1_BENCHMARKS, component=c) for c in dict.fromkeys(comps)]
@@ -676,8 +677,16 @@ def run_evaluation(cfg: EvalConfig) -> EvalReport:
 
     cfg.validate()
     benches = resolve_benchmarks(cfg.mixture, cfg.root)
+    empty = [f"{b.name} ({b.manifest})" for b in benches if benchmark_size(b, cfg.limit) == 0]
+    if not benches or empty:  # a report over 0 samples would read as a result
+        raise ValueError(
+            f"nothing to evaluate in {cfg.mixture}: "
+            + (f"benchmarks with 0 samples: {', '.join(empty)}" if empty else "it names no benchmarks")
+        )
     ckpt = checkpoint_identity(cfg.checkpoint)
     out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is an existing file, not a directory: name a folder for the report")
     (out / "benchmarks").mkdir(parents=True, exist_ok=True)
     report = EvalReport(cfg)
     model = flow_cfg = device = None

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pointdit.fieldcheck import check_dataclass, checked
 from pointdit.flow import FlowConfig, sample
 from pointdit.loading import flow_config_from_state, load_model_from_checkpoint, resolve_device
 
@@ -52,14 +53,25 @@ FOCAL_RANGE = (0.1, 100.0)
 class PredictConfig:
     inputs: list[str]
     checkpoint: str
-    out: str
-    steps: int = 1
-    resolution: int | None = None  # working resolution S; None = the checkpoint's
-    init: str = "zeros"  # zeros | noise
-    seed: int = 0
+    out: str  # a directory (created); an existing file there is refused before any work
+    steps: int = checked(1, ge=1)
+    resolution: int | None = checked(None, ge=1)  # working resolution S; None = the checkpoint's
+    init: str = checked("zeros", choices=("zeros", "noise"))
+    seed: int = checked(0, ge=0)
     device: str = "auto"
     use_ema: bool = True
     encoder_weights: str | None = None
+
+    def validate(self) -> None:
+        """Every field's type and range, and an output directory that can exist: before anything runs."""
+        check_dataclass(self)
+        out = Path(self.out)
+        blocker = next((q for q in (out, *out.parents) if q.exists() and not q.is_dir()), None)
+        if blocker is not None:
+            what = "is" if blocker == out else f"lies under {blocker}, which is"
+            raise ValueError(
+                f"--out {out} {what} an existing file, not a directory: name a folder for the outputs"
+            )
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -378,6 +390,7 @@ def write_outputs(out: Path, name: str, image: np.ndarray, res: dict) -> dict[st
 def run_predict(cfg: PredictConfig) -> list[Path]:
     """Predict every image of ``cfg.inputs``; returns the PLY paths. Every input is decoded before the model
     is loaded, so a bad file fails at once (naming all bad files) instead of after minutes of work."""
+    cfg.validate()
     images = collect_images(cfg.inputs)
     bad = []
     for p in images:
