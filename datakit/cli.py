@@ -239,10 +239,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     """Parse, dispatch to the sub-command, and turn expected errors into one clear line and exit code 2."""
+    from datakit.storage import StoreError  # object-store errors name bucket and key: one line too
+
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, KeyError, ValueError, RuntimeError) as exc:
+    except (FileNotFoundError, PermissionError, StoreError, KeyError, ValueError, RuntimeError) as exc:
         print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -28,6 +28,7 @@ from typing import Any
 
 from datakit import manifest as mf
 from datakit.outlock import writer_lock
+from datakit.publish import loc, out_location, write_shard_at
 from datakit.schema import Sample
 from datakit.shards import SHARDS_DIR, write_shard
 from datakit.sources import SampleRef, Source, get_source, parse_options
@@ -75,7 +76,7 @@ class ConversionReport:
         if self.counters:
             lines.append("counters: " + ", ".join(f"{k}={v:g}" for k, v in sorted(self.counters.items())))
         if self.failed:
-            lines.append(f"failures listed in {Path(self.out) / mf.FAILURES_FILE}")
+            lines.append(f"failures listed in {loc(self.out, mf.FAILURES_FILE)}")
         return "\n".join(lines)
 
 
@@ -141,7 +142,7 @@ def _fingerprint(source: Source, plans: list[ShardPlan]) -> str:
 
 def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
     """Load, validate and write one shard; publish its part file; return rows, failures and counters."""
-    out = Path(out)
+    out = out_location(out)  # a directory or an object-store URL (datakit.publish)
     samples: list[Sample] = []
     failures: list[dict] = []
     counters: Counter = Counter()
@@ -157,12 +158,12 @@ def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
     rows: list[dict] = []
     try:
         if samples:
-            stored = write_shard(
-                out, plan.name, samples, points_dtype=plan.points_dtype, image_codec=plan.image_codec
-            )
+            writer = write_shard_at if is_url(out) else write_shard  # an object store: local temp + upload
+            stored = writer(out, plan.name, samples, points_dtype=plan.points_dtype, image_codec=plan.image_codec)
             rows = [mf.manifest_row(s, st) for s, st in zip(samples, stored, strict=True)]
         part = {"shard": plan.name, "rows": rows, "failures": failures, "counters": dict(counters)}
-        _atomic_write_json(out / PARTS_DIR / f"{plan.name}.json", part)
+        part["node"] = _node_id()  # where it ran (provenance; a cluster test checks every node took work)
+        _atomic_write_json(loc(out, PARTS_DIR, f"{plan.name}.json"), part)  # the shard's commit object
     except (
         OSError
     ) as exc:  # a full disk stops the run with one clear line (a sample's fault is recorded above)
@@ -176,6 +177,14 @@ class DiskFull(RuntimeError):
     """The output's device is full: the conversion stops (a rerun resumes once there is space)."""
 
 
+def _node_id() -> str:
+    """The Ray node this process runs on, or "local" outside Ray."""
+    ray = sys.modules.get("ray")
+    if ray is None or not ray.is_initialized():
+        return "local"
+    return ray.get_runtime_context().get_node_id()
+
+
 def _reason(exc: BaseException) -> str:
     msg = f"{type(exc).__name__}: {exc}"
     tb = traceback.extract_tb(exc.__traceback__)
@@ -185,15 +194,22 @@ def _reason(exc: BaseException) -> str:
     return msg
 
 
-def _atomic_write_json(path: Path, obj: Any) -> None:
+def _atomic_write_json(path: Path | str, obj: Any) -> None:
+    if is_url(path):
+        return mf.write_json_at(path, obj)  # one PUT: visible whole or not at all
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
     tmp.write_text(json.dumps(obj, default=mf._json_default))
     os.replace(tmp, path)
 
 
-def _load_part(out: Path, name: str) -> dict | None:
-    p = out / PARTS_DIR / f"{name}.json"
+def _load_part(out: Path | str, name: str) -> dict | None:
+    p = loc(out, PARTS_DIR, f"{name}.json")
+    if is_url(p):
+        try:
+            return mf.read_json_at(p)
+        except json.JSONDecodeError:
+            return None
     if not p.exists():
         return None
     try:
@@ -267,8 +283,9 @@ def convert(cfg: ConvertConfig) -> ConversionReport:
     source = source_cls(cfg.src, build_options(source_cls, cfg.options))  # options are validated here
     source.check_root()
     with writer_lock(cfg.out):
-        out = Path(cfg.out)
-        remove_stale_temps(out)
+        out = out_location(cfg.out)
+        if not is_url(out):  # an object store has no temporaries: shards are uploaded from a local temp dir
+            remove_stale_temps(out)
         try:
             return _convert_locked(cfg, source, out, t0)
         except OSError as exc:
@@ -310,9 +327,10 @@ def _convert_locked(cfg: ConvertConfig, source: Source, out: Path, t0: float) ->
     ]
     fingerprint = _fingerprint(source, plans)
 
-    plan_path = out / PLAN_FILE
-    if plan_path.exists():
-        previous = json.loads(plan_path.read_text()).get("fingerprint")
+    plan_path = loc(out, PLAN_FILE)
+    previous_plan = mf.read_json_at(plan_path)
+    if previous_plan is not None:
+        previous = previous_plan.get("fingerprint")
         if previous != fingerprint:
             raise RuntimeError(
                 f"{out} holds a different conversion (other dataset, options, shard size, limit or raw files); "
@@ -373,7 +391,7 @@ def _convert_locked(cfg: ConvertConfig, source: Source, out: Path, t0: float) ->
     if report.discovered != report.converted + report.failed:
         raise RuntimeError(f"internal error: {report.discovered} != {report.converted} + {report.failed}")
     _atomic_write_json(
-        out / mf.PROVENANCE_FILE,
+        loc(out, mf.PROVENANCE_FILE),
         {
             "dataset": source.name,
             "converter": f"{type(source).__module__}.{type(source).__name__}",
@@ -396,7 +414,12 @@ def _convert_locked(cfg: ConvertConfig, source: Source, out: Path, t0: float) ->
             "seconds": round(report.seconds, 3),
             "python": sys.version.split()[0],
             "fingerprint": fingerprint,
-            "ray": {"used": bool(cfg.use_ray), "workers": cfg.workers, "address": cfg.address},
+            "ray": {
+                "used": bool(cfg.use_ray),
+                "workers": cfg.workers,
+                "address": cfg.address,
+                "shards_per_node": dict(Counter(parts[p.name].get("node", "local") for p in plans)),
+            },
         },
     )
     return report

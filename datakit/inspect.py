@@ -14,22 +14,25 @@ from pathlib import Path
 import numpy as np
 
 from datakit import manifest as mf
+from datakit.mixture import resolve_root
+from datakit.publish import loc, out_location
 from datakit.schema import Sample
 from datakit.shards import ShardReader, sample_from_row
+from datakit.storage import is_url
 
 # --- summaries ----------------------------------------------------------------------------------------------
 
 
 def summarize(out: str | Path) -> str:
     """A human-readable summary of a conversion output directory or a mixture parquet."""
-    path = Path(out)
-    if path.is_file() and path.suffix == ".parquet":
+    path = out_location(out)  # a directory, a parquet file, or a URL of either (s3://...)
+    if str(path).endswith(".parquet") and (is_url(path) or Path(path).is_file()):
         table = mf.read_manifest(path)
         if "weight" in table.column_names:
             from datakit.mixture import summarize_mixture
 
             return summarize_mixture(path)
-        return _summarize_table(table, path.name)
+        return _summarize_table(table, str(path).rsplit("/", 1)[-1])
     table = mf.read_manifest(path)
     lines = [_summarize_table(table, str(path))]
     prov = mf.read_provenance(path)
@@ -55,12 +58,12 @@ def summarize(out: str | Path) -> str:
         for f in failures[:5]:
             lines.append(f"  {f['id']}  {f['source']}  {f['reason'][:160]}")
         if len(failures) > 5:
-            lines.append(f"  ... {len(failures) - 5} more in {path / mf.FAILURES_FILE}")
+            lines.append(f"  ... {len(failures) - 5} more in {loc(path, mf.FAILURES_FILE)}")
     else:
         lines.append("failures: none")
     excluded = mf.read_excluded(path)
     if excluded:
-        lines.append(f"excluded by the dataset: {len(excluded)} (listed in {path / mf.EXCLUDED_FILE})")
+        lines.append(f"excluded by the dataset: {len(excluded)} (listed in {loc(path, mf.EXCLUDED_FILE)})")
     return "\n".join(lines)
 
 
@@ -114,7 +117,7 @@ def verify(out: str | Path, progress: bool = True) -> VerifyResult:
     """Open every manifest row's sample and check it against its row; count problems, never stop early."""
     from tqdm.auto import tqdm
 
-    out = Path(out)
+    out = out_location(out)
     result = VerifyResult()
     try:
         table = mf.read_manifest(out)
@@ -233,13 +236,13 @@ def preview_grid(manifest_path: str | Path, n: int = 8, seed: int = 0, tile_heig
     if not rows:
         raise ValueError(f"{manifest_path}: manifest is empty")
     idx = np.linspace(0, len(rows) - 1, num=min(n, len(rows))).round().astype(int)
-    root = Path(manifest_path)
-    root = root if root.is_dir() else root.parent
+    located = mf.resolve_manifest(manifest_path)  # a directory, a parquet file or a URL
+    root = mf.location_parent(located)
     readers: dict[str, ShardReader] = {}
     panels = []
     for i in idx:
         row = rows[int(i)]
-        r = row.get("root") or str(root)
+        r = resolve_root(row["root"], located) if row.get("root") else root
         reader = readers.setdefault(r, ShardReader(r))
         sample = sample_from_row(reader, row)
         panel = sample_panels(sample, tile_height)
