@@ -48,14 +48,8 @@ from typing import Any
 import numpy as np
 
 from datakit.schema import Sample
-from datakit.shard_codecs import (
-    IMAGE_CODEC,
-    POINTMAP_CODEC,
-    ImageCodecSpec,
-    decode_image,
-    decode_points,
-    zarr_codecs,
-)
+from datakit.shard_codecs import ImageCodecSpec, zarr_codecs
+from datakit.shard_direct import DirectArray, ShardCorruptError, _NotDirect
 from datakit.storage import Store, StoreError, check_key, is_url, open_store
 
 SHARD_FORMAT_VERSION = 2
@@ -69,10 +63,6 @@ MASK_SKY = 2
 ZSTD_LEVEL = 3
 SHARDS_DIR = "shards"
 ARRAYS = ("image", "points", "mask")
-
-
-class ShardCorruptError(ValueError):
-    """A stored chunk or index fails its checksum or does not decode: the shard is damaged."""
 
 
 class ShardFormatError(ValueError):
@@ -194,120 +184,6 @@ def write_shard(
 
 # --- reading ----------------------------------------------------------------------------------------------
 
-_MAX_U64 = 2**64 - 1
-_DIRECT_INNER = {
-    ("bytes", "zstd"): "zstd",  # format 1 (no per-chunk checksum)
-    ("bytes", "zstd", "crc32c"): "zstd",
-    (POINTMAP_CODEC, "crc32c"): "points",
-    (IMAGE_CODEC, "crc32c"): "image",
-}
-
-
-class _NotDirect(Exception):
-    """The array is not in a layout ``DirectArray`` knows; read it through zarr instead."""
-
-
-def _crc32c(data: memoryview) -> bytes:
-    import google_crc32c
-
-    return np.uint32(google_crc32c.value(data)).tobytes()
-
-
-class DirectArray:
-    """One array of a shard in ``write_shard``'s layout, read through a ``Store`` without zarr's machinery.
-
-    That layout is one zarr v3 shard file per array (``sharding_indexed``, index at the end with a crc32c,
-    inner chunk = one sample). Opening reads ``zarr.json`` and the index (one suffix read); reading sample k
-    is one ranged read, a checksum and one decode. ``location`` is a store (with ``prefix`` the array's key
-    inside it) or a local array directory. Anything it does not know raises ``_NotDirect``.
-    """
-
-    def __init__(self, location: str | os.PathLike | Store, prefix: str = "") -> None:
-        self.store: Store = open_store(location) if isinstance(location, (str, os.PathLike)) else location
-        base = f"{prefix.rstrip('/')}/" if prefix else ""
-        meta = json.loads(self.store.read_bytes(base + "zarr.json"))
-        shape = [int(v) for v in meta.get("shape", [])]
-        try:
-            (codec,) = meta["codecs"]
-            cfg = codec["configuration"]
-            inner = tuple(c["name"] for c in cfg["codecs"])
-            ok = (
-                codec["name"] == "sharding_indexed"
-                and len(shape) >= 2
-                and meta["chunk_grid"]["configuration"]["chunk_shape"] == shape
-                and cfg["chunk_shape"] == [1, *shape[1:]]
-                and inner in _DIRECT_INNER
-                and cfg["codecs"][0].get("configuration", {}).get("endian", "little") == "little"
-                and [c["name"] for c in cfg["index_codecs"]] == ["bytes", "crc32c"]
-                and cfg.get("index_location", "end") == "end"
-                and meta["chunk_key_encoding"]["name"] == "default"
-                and meta["chunk_key_encoding"].get("configuration", {}).get("separator", "/") == "/"
-            )
-            dtype = np.dtype(meta["data_type"]).newbyteorder("<")
-            fill = meta.get("fill_value", 0)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise _NotDirect(str(exc)) from exc
-        if not ok:
-            raise _NotDirect(f"{self.store.join(base + 'zarr.json')}: not a layout the direct reader knows")
-        self.kind = _DIRECT_INNER[inner]
-        self.checksum = inner[-1] == "crc32c"
-        self.key = base + "/".join(["c"] + ["0"] * len(shape))
-        self.path = self.store.join(self.key)
-        self.shape = tuple(shape)
-        self.dtype = dtype
-        self.fill_value = np.asarray(fill, dtype=dtype) if not isinstance(fill, str) else np.array(0, dtype)
-        n = shape[0]
-        nbytes = n * 16 + 4
-        try:
-            raw = memoryview(self.store.read_suffix(self.key, nbytes))
-        except StoreError as exc:
-            raise ShardCorruptError(
-                f"{self.path}: too short for a shard index of {n} chunks ({exc})"
-            ) from exc
-        if _crc32c(raw[:-4]) != bytes(raw[-4:]):
-            raise ShardCorruptError(f"{self.path}: shard index checksum mismatch (the shard is damaged)")
-        self.index = np.frombuffer(raw[:-4], "<u8").reshape(n, 2)
-
-    def __len__(self) -> int:
-        return self.shape[0]
-
-    def __getitem__(self, k: int) -> np.ndarray:
-        k = int(k)
-        if not 0 <= k < self.shape[0]:
-            raise IndexError(f"{self.path}: sample {k} out of range (the shard holds {self.shape[0]})")
-        off, nb = (int(v) for v in self.index[k])
-        if off == _MAX_U64 and nb == _MAX_U64:  # zarr writes no chunk that is all fill value
-            return np.full(self.shape[1:], self.fill_value, self.dtype)
-        buf = memoryview(self.store.read_range(self.key, off, nb))
-        if self.checksum:
-            if nb < 4 or _crc32c(buf[:-4]) != bytes(buf[-4:]):
-                raise ShardCorruptError(f"{self.path}: chunk {k} checksum mismatch (the shard is damaged)")
-            buf = buf[:-4]
-        try:
-            if self.kind == "points":
-                return decode_points(buf, self.shape[1:], self.dtype)
-            if self.kind == "image":
-                return decode_image(buf, self.shape[1:])
-            from numcodecs import Zstd
-
-            arr = np.frombuffer(Zstd().decode(buf), self.dtype)
-        except ShardCorruptError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - any decoder's error: a damaged chunk
-            raise ShardCorruptError(
-                f"{self.path}: chunk {k} does not decode: {type(exc).__name__}: {exc}"
-            ) from exc
-        if arr.size != int(np.prod(self.shape[1:])):
-            raise ShardCorruptError(
-                f"{self.path}: chunk {k} decodes to {arr.size} values, expected {self.shape[1:]}"
-            )
-        return arr.reshape(self.shape[1:])
-
-    def close(self) -> None:
-        close_key = getattr(self.store, "close_key", None)
-        if close_key is not None:
-            close_key(self.key)
-
 
 def _check_location(shard: str, group: str) -> str:
     """The shard's key under the root; a shard path leaving the root or a group that is not a name is refused."""
@@ -407,13 +283,66 @@ class ShardReader:
         """(image uint8 HxWx3, points HxWx3 as stored (float16 or float32), mask uint8 HxW); read-only.
 
         Raises ``ShardCorruptError`` on a checksum mismatch, an undecodable chunk or non-finite points."""
-        image, points, mask = (np.asarray(a[int(index)]) for a in self.arrays(shard, group))
+        (out,) = self.read_many([(shard, group, index)])
+        if isinstance(out, Exception):
+            raise out
+        return out
+
+    def read_many(self, items: list[tuple[str, str, int]]) -> list[tuple[np.ndarray, ...] | Exception]:
+        """Several samples at once: on a store with ``read_ranges`` (an object store) every chunk of every
+        sample is fetched in one concurrent call, so a batch waits for about one round trip (read-ahead).
+        Each entry is the sample's arrays or the exception that reading it raised (one bad sample never
+        fails the others)."""
+        results: list[Any] = [None] * len(items)
+        plans: list[tuple[int, tuple[Any, ...], tuple[str, str, int]]] = []
+        requests: list[tuple[str, int, int]] = []
+        for j, (shard, group, index) in enumerate(items):
+            try:
+                arrs = self.arrays(shard, group)
+                spans = []
+                for a in arrs:
+                    if isinstance(a, DirectArray):
+                        span = a.span(index)
+                        spans.append(None if span is None else len(requests))
+                        if span is not None:
+                            requests.append((a.key, *span))
+                    else:
+                        spans.append(-1)  # zarr reads it
+                plans.append((j, arrs, (shard, group, int(index)), spans))
+            except Exception as exc:  # noqa: BLE001 - reported per sample
+                results[j] = exc
+        batched = getattr(self.store, "read_ranges", None)
+        data: list[bytes] | None = None
+        if batched is not None and len(requests) > 1:
+            try:
+                data = batched(requests)
+            except Exception:  # noqa: BLE001 - fall back to one read per chunk: errors then name their sample
+                data = None
+        for j, arrs, (shard, group, index), spans in plans:
+            try:
+                out = []
+                for a, r in zip(arrs, spans):
+                    if r == -1:
+                        out.append(np.asarray(a[index]))
+                    elif r is None:
+                        out.append(a.decode(index, None))
+                    elif data is not None:
+                        out.append(a.decode(index, data[r]))
+                    else:
+                        out.append(a.decode(index, self.store.read_range(*requests[r])))
+                results[j] = self._checked(shard, group, index, tuple(out))
+            except Exception as exc:  # noqa: BLE001 - reported per sample
+                results[j] = exc
+        return results
+
+    def _checked(self, shard: str, group: str, index: int, arrs: tuple) -> tuple:
+        points = arrs[1]
         if not np.isfinite(points).all():
             bad = int((~np.isfinite(points)).any(axis=-1).sum())
             raise ShardCorruptError(
                 f"{self._url(shard)}[{group}][{index}]: {bad} points decode to non-finite values (damaged shard)"
             )
-        return image, points, mask
+        return arrs
 
     def read_arrays(self, shard: str, group: str, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(image uint8 HxWx3, points float32 HxWx3, mask uint8 HxW)."""

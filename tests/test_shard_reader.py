@@ -301,3 +301,40 @@ def test_missing_shard_error_without_del_noise(tmp_path: Path, monkeypatch) -> N
         DirectArray(out / SHARD / "r24x40" / "image")
     gc.collect()
     assert unraisable == []
+
+
+def test_reader_on_an_object_store_is_direct_and_batched(s3_env, tmp_path: Path, monkeypatch) -> None:
+    """On S3 (moto's server on 127.0.0.1) the same bytes, the direct path, all chunks of a batch in one call."""
+    import uuid
+
+    from datakit.storage import open_store, publish_shard
+
+    out, where = _dataset(tmp_path)
+    url = f"s3://{s3_env.bucket}/reader-{uuid.uuid4().hex[:8]}"
+    store = open_store(url)
+    publish_shard(store, out, "ds")
+    calls = []
+    real = type(store).read_ranges
+
+    def counting(self, requests):
+        calls.append(len(requests))
+        return real(self, requests)
+
+    monkeypatch.setattr(type(store), "read_ranges", counting)
+    remote, local = ShardReader(f"{url}/ds"), ShardReader(out)
+    got = remote.read_many(where)
+    assert calls and max(calls) == 3 * len(where) - 11  # every written chunk of the batch in one call
+    for item, arrs in zip(where, got):
+        assert all(isinstance(a, DirectArray) for a in remote.arrays(item[0], item[1]))
+        for x, y in zip(arrs, local.read(*item)):
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+    # a damaged object on the store is a checksum error naming the object, for that sample only
+    arr = DirectArray(out / SHARD / "r24x40" / "points")
+    off, nb = (int(v) for v in arr.index[1])
+    data = bytearray(Path(arr.path).read_bytes())
+    data[off + nb // 3] ^= 0x04
+    store.write_bytes(f"ds/{SHARD}/r24x40/points/c/0/0/0/0", bytes(data))
+    fresh = ShardReader(f"{url}/ds").read_many([(SHARD, "r24x40", i) for i in range(3)])
+    assert isinstance(fresh[1], ShardCorruptError) and "s3://" in str(fresh[1])
+    assert not isinstance(fresh[0], Exception) and not isinstance(fresh[2], Exception)
