@@ -1,7 +1,8 @@
 """Summaries, verification and preview pictures of converted datasets (and mixtures).
 
-``summarize`` reads only parquet files (fast on millions of rows); ``verify`` opens every sample and fails
-loudly on anything wrong; ``preview_grid`` draws, per sample, RGB | depth colour map | point map as RGB |
+``summarize`` reads only parquet files (fast on millions of rows); ``verify`` opens every sample through
+``datakit.shards.ShardReader`` (so every stored chunk's crc32c is checked, points must decode finite, and a
+shard path outside the dataset root is refused) and fails loudly on anything wrong; ``preview_grid`` draws, per sample, RGB | depth colour map | point map as RGB |
 valid/sky mask, because a person checks geometry faster by looking than by reading numbers.
 """
 
@@ -114,7 +115,8 @@ class VerifyResult:
 
 
 def verify(out: str | Path, progress: bool = True) -> VerifyResult:
-    """Open every manifest row's sample and check it against its row; count problems, never stop early."""
+    """Open every manifest row's sample (checksums, finiteness, shard path) and check it against its row;
+    count problems, never stop early."""
     from tqdm.auto import tqdm
 
     out = out_location(out)
