@@ -2,6 +2,13 @@
 # AdamW (0.9, 0.95), wd 0, lr = blr x global batch / 256 with blr 5e-5, 5 warm-up epochs, then constant, 30 epochs.
 # The paper trains on 64 H100s; it does not give the global batch: we use JiT's 1024 (= 64 GPUs x 16).
 # Launch: torchrun --nproc_per_node 8 --nnodes 8 ... -m pointdit.cli train --config configs/stage1_H.yaml
+# Batch: global_batch 1024 = 64 GPUs x 16 per GPU here. If your per-GPU batch is fixed (memory), set
+# data.global_batch = per-GPU batch x number of GPUs (it must divide evenly; no gradient accumulation, as in
+# the paper) and leave blr as it is: lr = blr x global_batch / 256 follows (linear scaling), warm-up and epochs
+# are in epochs so they cover the same samples in fewer or more steps; the EMA decays are per step (a bigger
+# batch makes their horizon longer in samples).
+# E.g. B's and L's 64 per GPU on the paper's 64 GPUs for H: data.global_batch=4096 (4x), lr 8.0e-04
+# (Table 6 gives 4x the GPUs for H; whether the paper also used 4x the batch is not stated).
 model: {name: H, resolution: 256, encoder_weights: weights/dinov3-vith16plus}
 data: {source: mixtures/stage1.parquet, global_batch: 1024, num_workers: 10, augment: stage1}
 optim: {blr: 5.0e-5, warmup_epochs: 5, epochs: 30}

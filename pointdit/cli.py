@@ -54,6 +54,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         baseline=args.baseline,
         bf1_everywhere=args.bf1_everywhere,
         precision=args.precision,
+        max_norm=args.max_norm,
     )
     report = run_evaluation(cfg)
     print(report.markdown())
@@ -132,6 +133,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--bf1-everywhere", action="store_true", help="BF1 on every benchmark, not only the paper's 3"
     )
     e.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
+    e.add_argument(
+        "--max-norm",
+        type=float,
+        default=None,
+        help="also drop pixels whose predicted normalised norm exceeds this (2.9 = predict's sky filter); "
+        "default: none, every GT-valid pixel is scored (MoGe's protocol)",
+    )
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_eval)
 

@@ -4,6 +4,8 @@ For every benchmark of the eval spec and every (init, steps, seed) setting, each
 the same network, aligned to the ground truth with ``pointdit.metrics`` and scored at full working resolution
 on every GT-valid pixel (``evaluate_sample``: points with scale + xyz shift, depth = z of the prediction with
 its own scale + shift). BF1 is computed on the benchmarks that support it (HAMMER, iBims-1, Booster).
+The prediction's sky filter (norm > 2.9) is not applied: like MoGe's, the protocol scores every GT-valid pixel
+(``max_norm`` turns the filter on and counts the pixels it drops).
 
 Sampling uses the checkpoint's own flow settings (``loading.flow_config_from_state``). With ``init="noise"``
 each sample's starting noise is drawn from a generator seeded by (seed, sample id), so a sample gets the
@@ -86,6 +88,9 @@ class EvalConfig:
     baseline: bool = False  # also score the trivial fronto-parallel plane (see plane_baseline)
     bf1_everywhere: bool = False  # BF1 on every benchmark, not only HAMMER / iBims-1 / Booster
     precision: str = "bf16"  # bf16 autocast on CUDA | fp32; the CPU always runs fp32
+    # None (default, MoGe's protocol): score every GT-valid pixel. A number: also drop the pixels whose predicted
+    # normalised point has a norm above it (2.9 = predict's sky filter), counted per sample as "filtered_px".
+    max_norm: float | None = None
 
     def validate(self) -> None:
         if self.init not in ("zeros", "noise"):
@@ -100,6 +105,8 @@ class EvalConfig:
             raise ValueError(f"precision must be 'bf16' or 'fp32', got {self.precision!r}")
         if self.limit is not None and self.limit < 1:
             raise ValueError(f"limit must be >= 1 or None, got {self.limit}")
+        if self.max_norm is not None and not self.max_norm > 0:
+            raise ValueError(f"max_norm must be > 0 or None, got {self.max_norm}")
 
     def settings(self) -> list[Setting]:
         seeds = tuple(dict.fromkeys(int(s) for s in self.seeds)) if self.init == "noise" else (0,)
@@ -340,10 +347,14 @@ def evaluate_benchmark(
             gt_t = torch.from_numpy(gt).to(device)
             valid_t = torch.from_numpy(valid).to(device)
             for s in settings:
-                if n_valid < MIN_VALID_PX:
+                scored = valid_t
+                if cfg.max_norm is not None and s.init != "plane":
+                    scored = valid_t & (preds[s.name][j].norm(dim=-1) <= cfg.max_norm)
+                    rec.setdefault("filtered_px", {})[s.name] = n_valid - int(scored.sum())
+                if int(scored.sum()) < MIN_VALID_PX:
                     rec[s.name] = None  # too few GT pixels to align: counted, not scored
                     continue
-                m = evaluate_sample(preds[s.name][j], gt_t, valid_t, compute_bf1=bench.bf1, sample_id=sid)
+                m = evaluate_sample(preds[s.name][j], gt_t, scored, compute_bf1=bench.bf1, sample_id=sid)
                 rec[s.name] = {k: float(v) for k, v in m.items()}
             per_sample.append(rec)
         bar.update(len(batch))
@@ -657,6 +668,8 @@ def benchmark_fingerprint(cfg: EvalConfig, bench: Benchmark, ckpt: dict[str, Any
         },
         "component": bench.component,
     }
+    if cfg.max_norm is not None:  # only when set, so that earlier results keep their fingerprint
+        keep["max_norm"] = cfg.max_norm
     return hashlib.sha256(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

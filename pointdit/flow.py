@@ -13,6 +13,13 @@ x_hat = x stays the minimiser (the literal x - eps would pull x_hat away from x 
 Per-pixel norms are over the 3 coordinates and the sums are over all M = H W pixels (invalid ones carry
 weight 0), then averaged over the batch, as the paper's equations read.
 
+|x_i| in L_rel is measured from ``rel_origin``: "camera" (default) = the camera centre, which the centroid
+normalisation moves to c = -mu / s, so |x_i - c| = |X_i| / s, the metric distance from the camera in units of
+the map's scale; "centroid" = the normalised frame's origin. The paper motivates L_rel with distant points
+dominating and nearby detail being under-weighted, i.e. distance from the camera, and writes |x_i| for the
+un-normalised point; measured from the centroid the largest weights (up to 1 / xi) fall on whatever lies at
+the middle of the scene instead (docs/decisions.md).
+
 Ablation switches: ``prediction="v"`` (the network outputs v; x_hat = z_t + (1 - t) v_hat), ``loss_space="x"``
 (L_fm on x_hat - x), ``rel_weight=0`` (no relative loss), ``deterministic`` (t = 0 and no noise: a regressor).
 """
@@ -24,6 +31,8 @@ from typing import Any
 
 import torch
 from torch import nn
+
+REL_ORIGINS = ("camera", "centroid")
 
 
 @dataclass
@@ -38,6 +47,7 @@ class FlowConfig:
     loss_space: str = "v"  # "v" (paper) | "x" (ablation d's alternative)
     deterministic: bool = False  # t = 0 and eps = 0: the deterministic-regression baseline
     noise_scale: float = 1.0  # eps ~ N(0, I) as in the paper, at 256 and 512 alike
+    rel_origin: str = "camera"  # where |x_i| of L_rel is measured from: "camera" | "centroid" (see above)
 
     def __post_init__(self) -> None:
         if self.prediction not in ("x", "v"):
@@ -46,6 +56,13 @@ class FlowConfig:
             raise ValueError(f"FlowConfig.loss_space must be 'x' or 'v', got {self.loss_space!r}")
         if not 0.0 <= self.p_zero <= 1.0:
             raise ValueError(f"FlowConfig.p_zero must be in [0, 1], got {self.p_zero}")
+        if self.rel_origin not in REL_ORIGINS:
+            raise ValueError(f"FlowConfig.rel_origin must be one of {REL_ORIGINS}, got {self.rel_origin!r}")
+
+
+def camera_in_normalized_frame(centroid: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """(B, 3) camera centre after x_tilde = (x - mu) / s: the metric origin 0 maps to -mu / s."""
+    return -centroid.float() / scale.float().view(-1, 1)
 
 
 def _device_of(generator: torch.Generator | None, device: Any) -> torch.device:
@@ -94,7 +111,7 @@ def training_loss(
     weights: torch.Tensor,
     cfg: FlowConfig | None = None,
     generator: torch.Generator | None = None,
-    origin: torch.Tensor | None = None,
+    camera: torch.Tensor | None = None,
     t: torch.Tensor | None = None,
     eps: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -103,11 +120,16 @@ def training_loss(
 
     ``t`` (B,) and ``eps`` (B, 3, S, S), optional: draws made by the caller (e.g. per sample with
     ``sample_t`` / ``sample_noise``, which honour ``deterministic``); otherwise drawn here from ``generator``.
-    ``origin`` (B, 3), optional: the point, in the normalised frame, that |x_i| in L_rel is measured from;
-    None = the frame's origin (the centroid), as eq. 8 is written in normalised space; pass -centroid / scale
-    to measure from the camera instead.
+    ``camera`` (B, 3): the camera centre in the normalised frame (``camera_in_normalized_frame(centroid,
+    scale)``), which |x_i| in L_rel is measured from when ``cfg.rel_origin`` is "camera" (required then: no
+    silent fallback to the centroid); unused when it is "centroid".
     Returns the loss and detached terms {"loss", "fm", "rel"}."""
     cfg = cfg or FlowConfig()
+    if cfg.rel_origin == "camera" and camera is None:
+        raise ValueError(
+            "training_loss: flow.rel_origin='camera' needs camera= the camera centre in the normalised frame "
+            "(camera_in_normalized_frame(centroid, scale)); or set flow.rel_origin='centroid'"
+        )
     x = target_norm.float()
     w = weights.float()
     b = x.shape[0]
@@ -124,7 +146,7 @@ def training_loss(
     else:
         fm = ((x_hat - x) ** 2).sum(1)
     fm = (w * fm).mean((1, 2)).mean()
-    ref = x if origin is None else x - origin.float().view(-1, 3, 1, 1)
+    ref = x - camera.to(x.device).float().view(-1, 3, 1, 1) if cfg.rel_origin == "camera" else x
     rel = (x_hat - x).abs().sum(1) / (ref.norm(dim=1) + cfg.rel_xi)
     rel = (w * rel).mean((1, 2)).mean()
     loss = fm + cfg.rel_weight * rel if cfg.rel_weight else fm

@@ -44,7 +44,7 @@ from pointdit.distributed import (
     wrap_model,
 )
 from pointdit.ema import EMA
-from pointdit.flow import FlowConfig, training_loss
+from pointdit.flow import FlowConfig, camera_in_normalized_frame, training_loss
 from pointdit.model import PointDiT, build_model, flops_breakdown
 from pointdit.normalize import normalize_points
 from pointdit.train_config import TrainConfig
@@ -62,8 +62,8 @@ class FlowLoss(nn.Module):
         self.model = model
         self.flow = flow
 
-    def forward(self, image, target, weights, t, eps):
-        return training_loss(self.model, image, target, weights, self.flow, t=t, eps=eps)
+    def forward(self, image, target, weights, t, eps, camera=None):
+        return training_loss(self.model, image, target, weights, self.flow, camera=camera, t=t, eps=eps)
 
 
 def sample_seed(seed: int, step: int, sample_id: str) -> int:
@@ -265,7 +265,8 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
         for group in optimizer.param_groups:
             group["lr"] = lr
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_bf16):
-            loss, terms = wrapped(image, norm.points, norm.weights, t, eps)
+            camera = camera_in_normalized_frame(norm.centroid, norm.scale)  # L_rel's origin (flow.rel_origin)
+            loss, terms = wrapped(image, norm.points, norm.weights, t, eps, camera)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         clip = cfg.optim.grad_clip if cfg.optim.grad_clip else float("inf")

@@ -35,6 +35,9 @@ class Oracle(nn.Module):
         return (x - z) / (1 - t.view(-1, 1, 1, 1))
 
 
+CENTROID = FlowConfig(rel_origin="centroid")  # these batches carry no camera: L_rel from the centroid
+
+
 def gen(seed=0):
     return torch.Generator().manual_seed(seed)
 
@@ -136,7 +139,7 @@ def loss_inputs(seed=0):
 def test_loss_at_pure_noise_is_the_weighted_point_error():
     img, x, w = loss_inputs()
     delta = 0.1
-    cfg = FlowConfig(p_zero=1.0)  # t = 0: v_hat - v = x_hat - x
+    cfg = FlowConfig(p_zero=1.0, rel_origin="centroid")  # t = 0: v_hat - v = x_hat - x
     loss, terms = training_loss(Oracle(x, offset=delta), img, x, w, cfg, gen())
     fm = (w * 3 * delta**2).mean(dim=(1, 2)).mean()
     rel = (w * 3 * delta / (x.norm(dim=1) + cfg.rel_xi)).mean(dim=(1, 2)).mean()
@@ -144,10 +147,13 @@ def test_loss_at_pure_noise_is_the_weighted_point_error():
     torch.testing.assert_close(terms["rel"], rel)
     torch.testing.assert_close(loss, fm + 0.1 * rel)
     origin = torch.tensor([[1.0, 2.0, -3.0], [0.0, 0.0, -5.0]])
-    _, moved = training_loss(Oracle(x, offset=delta), img, x, w, cfg, gen(), origin=origin)
+    cam_cfg = FlowConfig(p_zero=1.0, rel_origin="camera")
+    _, moved = training_loss(Oracle(x, offset=delta), img, x, w, cam_cfg, gen(), camera=origin)
     rel_cam = (w * 3 * delta / ((x - origin.view(2, 3, 1, 1)).norm(dim=1) + cfg.rel_xi)).mean((1, 2)).mean()
     torch.testing.assert_close(moved["rel"], rel_cam)
-    no_rel, _ = training_loss(Oracle(x, offset=delta), img, x, w, FlowConfig(p_zero=1.0, rel_weight=0), gen())
+    no_rel, _ = training_loss(
+        Oracle(x, offset=delta), img, x, w, FlowConfig(p_zero=1.0, rel_weight=0, rel_origin="centroid"), gen()
+    )
     torch.testing.assert_close(no_rel, fm)
 
 
@@ -155,12 +161,17 @@ def test_v_loss_divides_the_point_error_by_one_minus_t_squared():
     img, x, w = loss_inputs()
     delta = 0.2
     oracle = Oracle(x, offset=delta)
-    _, terms = training_loss(oracle, img, x, w, FlowConfig(p_zero=0.0), gen(4))
+    _, terms = training_loss(oracle, img, x, w, FlowConfig(p_zero=0.0, rel_origin="centroid"), gen(4))
     t = oracle.calls[0][1]
     per_image = (w * 3 * delta**2).mean(dim=(1, 2)) / (1 - t).clamp_min(0.05) ** 2
     torch.testing.assert_close(terms["fm"], per_image.mean())
     _, x_terms = training_loss(
-        Oracle(x, offset=delta), img, x, w, FlowConfig(p_zero=0.0, loss_space="x"), gen(4)
+        Oracle(x, offset=delta),
+        img,
+        x,
+        w,
+        FlowConfig(p_zero=0.0, loss_space="x", rel_origin="centroid"),
+        gen(4),
     )
     torch.testing.assert_close(x_terms["fm"], (w * 3 * delta**2).mean(dim=(1, 2)).mean())
 
@@ -169,21 +180,23 @@ def test_caller_drawn_time_and_noise_are_used_as_given():
     img, x, w = loss_inputs()
     t, eps = torch.tensor([0.0, 0.5]), torch.randn(2, 3, 8, 8, generator=gen(9))
     oracle = Oracle(x, offset=0.1)
-    loss, _ = training_loss(oracle, img, x, w, FlowConfig(), t=t, eps=eps)
+    loss, _ = training_loss(oracle, img, x, w, CENTROID, t=t, eps=eps)
     z, t_seen = oracle.calls[0]
     assert torch.equal(t_seen, t)
     torch.testing.assert_close(z, t.view(2, 1, 1, 1) * x + (1 - t.view(2, 1, 1, 1)) * eps)
-    again, _ = training_loss(Oracle(x, offset=0.1), img, x, w, FlowConfig(), gen(123), t=t, eps=eps)
+    again, _ = training_loss(Oracle(x, offset=0.1), img, x, w, CENTROID, gen(123), t=t, eps=eps)
     assert torch.equal(loss, again)  # the generator is not consulted
 
 
 def test_v_prediction_and_deterministic_ablations():
     img, x, w = loss_inputs()
     oracle = Oracle(x, prediction="v")  # an exact velocity: x_hat = z + (1 - t) v_hat = x
-    loss, terms = training_loss(oracle, img, x, w, FlowConfig(prediction="v", p_zero=0.0), gen())
+    loss, terms = training_loss(
+        oracle, img, x, w, FlowConfig(prediction="v", p_zero=0.0, rel_origin="centroid"), gen()
+    )
     assert loss.item() < 1e-8 and terms["rel"].item() < 1e-6
     det = Oracle(x)
-    training_loss(det, img, x, w, FlowConfig(deterministic=True), gen())
+    training_loss(det, img, x, w, FlowConfig(deterministic=True, rel_origin="centroid"), gen())
     z, t = det.calls[0]
     assert (z == 0).all() and (t == 0).all()
 
@@ -194,7 +207,7 @@ def test_gradients_flow_through_the_prediction_only():
     img = torch.nn.functional.interpolate(img, size=32)
     x = torch.nn.functional.interpolate(x, size=32)
     w = torch.ones(2, 32, 32)
-    loss, _ = training_loss(model, img, x, w, FlowConfig(), gen())
+    loss, _ = training_loss(model, img, x, w, CENTROID, gen())
     loss.backward()
     assert model.final_layer.linear.weight.grad.abs().sum() > 0
     assert math.isfinite(loss.item())
@@ -227,9 +240,10 @@ def test_a_tiny_model_overfits_one_batch(one_thread):
     weights = torch.ones(2, 32, 32)
     opt = torch.optim.AdamW(model.trainable_parameters(), lr=2e-3, betas=(0.9, 0.95), weight_decay=0.0)
     cfg = FlowConfig()
+    camera = torch.tensor([[0.0, 0.0, -2.0]]).repeat(2, 1)  # L_rel from a camera 2 units behind the maps
     losses = []
     for _ in range(100):
-        loss, _ = training_loss(model, img, target, weights, cfg, g)
+        loss, _ = training_loss(model, img, target, weights, cfg, g, camera=camera)
         opt.zero_grad()
         loss.backward()
         opt.step()

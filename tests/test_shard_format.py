@@ -120,3 +120,16 @@ def test_benchmark_converters_default_to_float32_points() -> None:
     assert conv.shard_storage(cfg, get_source("kitti")(".")).get("points_dtype") == "float32"
     cfg = conv.ConvertConfig("kitti", ".", ".", points_dtype="float16")
     assert conv.shard_storage(cfg, get_source("kitti")(".")).get("points_dtype") == "float16"
+
+
+def test_cli_flags_reach_the_shards(tmp_path: Path, capsys) -> None:
+    from datakit.cli import main
+    from tests.test_shards_convert import ToySource  # noqa: F401 - registers the toy source
+
+    out = tmp_path / "cli"
+    argv = ["convert", "_toy", "--src", str(tmp_path), "--out", str(out), "--no-ray", "--quiet"]
+    assert main([*argv, "--points-dtype", "float32", "--image-codec", "jpeg:80", "--option", "n=2"]) == 0
+    meta = mf.manifest_metadata(out)
+    assert (meta["points_dtype"], meta["image_codec"]) == ("float32", "jpeg:80")
+    assert main([*argv[:-3], str(tmp_path / "bad"), "--no-ray", "--quiet", "--image-codec", "webp"]) == 2
+    assert "image codec 'webp'" in capsys.readouterr().err

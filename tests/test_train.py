@@ -137,7 +137,7 @@ def _build(res: int = 32):
     with torch.no_grad():
         for p in model.trainable_parameters():
             p.add_(0.02 * torch.randn_like(p))
-    return FlowLoss(model, FlowConfig())
+    return FlowLoss(model, FlowConfig(rel_origin="centroid"))  # the batch carries no camera
 
 
 def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
