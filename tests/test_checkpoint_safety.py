@@ -123,9 +123,10 @@ def test_old_format_checkpoint_converts_safely(tmp_path: Path) -> None:
     assert torch.serialization.get_unsafe_globals_in_checkpoint(again) == []
 
 
-def test_arrays_outside_the_old_rng_slot_are_refused(tmp_path: Path) -> None:
+@pytest.mark.parametrize("dtype", [np.float64, np.uint32])  # float64: not allow-listed; uint32: wrong slot
+def test_arrays_outside_the_old_rng_slot_are_refused(tmp_path: Path, dtype) -> None:
     path = tmp_path / "arrays.pt"
-    torch.save(_state(config={"x": np.zeros(3)}), path)
+    torch.save(_state(config={"x": np.zeros(3, dtype)}), path)
     with pytest.raises(RuntimeError, match="arrays.pt.*refused"):
         ckpt.load_checkpoint(path)
 
