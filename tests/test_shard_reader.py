@@ -235,7 +235,10 @@ def test_non_finite_points_are_a_bad_sample(tmp_path: Path) -> None:
     stored = write_shard(tmp_path, "shard_00000", [good, bad, coord_sample("n", 2)])
     write_manifest(tmp_path, [manifest_row(s, st) for s, st in zip([good, bad, good], stored)], "n", "t")
     with pytest.raises(ShardCorruptError, match="non-finite"):
-        ShardReader(tmp_path).read(SHARD, "r24x40", 1)
+        ShardReader(tmp_path).read(SHARD, "r24x40", 1)  # float32 (the writer keeps NaN out of float16)
+    _write_v1(tmp_path, "v1", [good, bad])  # format 1 forced float16: a NaN there is float16 too
+    with pytest.raises(ShardCorruptError, match="1 points decode to non-finite"):
+        ShardReader(tmp_path).read("shards/v1.zarr", "r24x40", 1)
     stream = PointMapStream(tmp_path, 16, batch_size=3, train=False)
     (batch,) = list(stream)
     assert len(batch["id"]) == 2 and stream.skipped == 1
