@@ -185,6 +185,9 @@ def resolve_benchmarks(mixture: str, root: str | None) -> list[Benchmark]:
     from datakit.mixture import read_parquet_schema
 
     schema = read_parquet_schema(manifest)  # names and describes a file that is not parquet
+    lacking = sorted({"id", "shard", "group", "index", "height", "width", "dataset"} - set(schema.names))
+    if lacking:
+        raise ValueError(f"{manifest}: a parquet file but not a manifest or mixture (lacks columns {lacking})")
     if "component" in schema.names:  # a mixture: one benchmark per component, in order of appearance
         comps = pq.read_table(manifest, columns=["component"]).column("component").to_pylist()
         return [Benchmark(c, manifest, c in BF1_BENCHMARKS, component=c) for c in dict.fromkeys(comps)]

@@ -165,3 +165,14 @@ def test_train_non_parquet_source(world, tmp_path, capsys) -> None:
     argv = ["train", "--config", TINY, "--source", str(world["np"]), "--out", str(out), "--max-steps", "1"]
     _fails(argv, capsys, str(world["np"]), "a text file of 5 bytes", "expected a parquet manifest or mixture")
     assert not out.exists()
+
+
+def test_eval_parquet_that_is_no_manifest(world, tmp_path, capsys) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    other = tmp_path / "other.parquet"
+    pq.write_table(pa.table({"a": [1, 2]}), other)
+    argv = ["eval", "--checkpoint", str(world["good"]), "--mixture", str(other), "--out", str(tmp_path / "r")]
+    _fails(argv + ["--quiet"], capsys, str(other), "not a manifest or mixture", "lacks columns")
+    assert not (tmp_path / "r").exists()
