@@ -172,3 +172,19 @@ def test_intrinsics_check_tolerance_and_refused_correction(tmp_path):
     (ref,) = MVSSynthSource(raw).discover().refs
     with pytest.raises(ValueError, match="with the GTAV_540 correction still: c_y=200"):
         MVSSynthSource(raw, k_check="correct_gtav540").load(ref)
+
+
+def test_depth_contract(tmp_path):
+    from datakit.codecs import CodecError, write_exr
+
+    write_mvs_synth(tmp_path)
+    ref = MVSSynthSource(tmp_path).discover().refs[0]
+    depth = tmp_path / ref.file("depth")
+    write_exr(depth, {"Y": np.arange(H * W, dtype=np.uint32).reshape(H, W)})  # an id map, not depth
+    with pytest.raises(CodecError, match="MVS-Synth depth: dtype uint32 is not float"):
+        MVSSynthSource(tmp_path).load(ref)
+    z = np.full((H, W), 20.0, np.float32)
+    z[4, 5:9] = -3.0  # no depth is negative
+    write_exr(depth, {"Y": z})
+    with pytest.raises(CodecError, match="4 of 960 values lie outside the plausible 0.001..1e\\+06"):
+        MVSSynthSource(tmp_path).load(ref)
