@@ -159,7 +159,9 @@ def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
     try:
         if samples:
             writer = write_shard_at if is_url(out) else write_shard  # an object store: local temp + upload
-            stored = writer(out, plan.name, samples, points_dtype=plan.points_dtype, image_codec=plan.image_codec)
+            stored = writer(
+                out, plan.name, samples, points_dtype=plan.points_dtype, image_codec=plan.image_codec
+            )
             rows = [mf.manifest_row(s, st) for s, st in zip(samples, stored, strict=True)]
         part = {"shard": plan.name, "rows": rows, "failures": failures, "counters": dict(counters)}
         part["node"] = _node_id()  # where it ran (provenance; a cluster test checks every node took work)
@@ -221,12 +223,12 @@ def _load_part(out: Path | str, name: str) -> dict | None:
 def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfig, on_done) -> None:
     import ray
 
-    from datakit.ray_local import init_local, shutdown_local
+    from datakit.ray_local import init_cluster, init_local, shutdown_local
 
     started_here = not ray.is_initialized()
     if started_here:
         if cfg.address:  # a cluster is used exactly as its operator configured it
-            ray.init(address=cfg.address, log_to_driver=False)
+            init_cluster(cfg.address)
         else:  # a private session: loopback only, reaped with this driver (datakit.ray_local)
             init_local(num_cpus=cfg.workers or os.cpu_count())
     remote = ray.remote(num_cpus=1, max_retries=1)(convert_shard)

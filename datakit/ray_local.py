@@ -5,8 +5,8 @@ raylet and every worker to all interfaces (``*:port``), so anyone on the network
 itself binds to 127.0.0.1 when the node's IP is the loopback address, which it chooses for a local session
 only where "clusters are not supported" (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``). ``init_local`` sets
 that switch for the duration of ``ray.init`` (Ray's child processes inherit it), so every Ray process of
-the session listens on 127.0.0.1 only; joining a cluster with ``--address`` is left exactly as the user
-configured it.
+the session listens on 127.0.0.1 only. Joining a cluster with ``--address`` is left exactly as the user
+configured it (``init_cluster``; a loopback address is kept literal, which Ray would otherwise rewrite).
 
 Second, a driver killed with ``kill -9`` takes its GCS and raylet with it, but Ray's two agents
 (``ray::DashboardAgent``, ``ray::RuntimeEnvAgent``) notice within ~2 s and then block for up to 60 s in a
@@ -24,6 +24,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
@@ -34,13 +36,9 @@ def init_local(num_cpus: int | None = None, **kwargs) -> None:
     """``ray.init`` for a private single-node session: loopback only, no dashboard, a watchdog."""
     global _watchdog
     import ray
-    from ray._private import ray_constants
 
     before = {pid for pid, _ in _descendants(os.getpid())}
-    old_env, old_const = os.environ.get(LOOPBACK_SWITCH), ray_constants.ENABLE_RAY_CLUSTER
-    os.environ[LOOPBACK_SWITCH] = "0"
-    ray_constants.ENABLE_RAY_CLUSTER = False  # read at call time by ray._private.services
-    try:
+    with _loopback():
         ray.init(
             num_cpus=num_cpus or os.cpu_count(),
             include_dashboard=False,
@@ -48,14 +46,40 @@ def init_local(num_cpus: int | None = None, **kwargs) -> None:
             configure_logging=False,
             **kwargs,
         )
+    started = [(pid, st) for pid, st in _descendants(os.getpid()) if pid not in before and _is_ray(pid)]
+    _watchdog = _start_watchdog(started)
+
+
+def init_cluster(address: str) -> None:
+    """Join an existing cluster at ``address`` exactly as given. Ray rewrites a loopback address
+    (127.0.0.1:6379) to this machine's network address, where a cluster bound to loopback does not
+    listen; the switch keeps it literal. Any other address is passed through untouched."""
+    import ray
+
+    host = address.split("://", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    if host in ("localhost", "::1") or host.startswith("127."):
+        with _loopback():
+            ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(address=address, log_to_driver=False)
+
+
+@contextmanager
+def _loopback() -> Iterator[None]:
+    """Ray chooses 127.0.0.1 as this node's IP inside the block (and its child processes inherit it)."""
+    from ray._private import ray_constants
+
+    old_env, old_const = os.environ.get(LOOPBACK_SWITCH), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[LOOPBACK_SWITCH] = "0"
+    ray_constants.ENABLE_RAY_CLUSTER = False  # read at call time by ray._private.services
+    try:
+        yield
     finally:
         ray_constants.ENABLE_RAY_CLUSTER = old_const
         if old_env is None:
             os.environ.pop(LOOPBACK_SWITCH, None)
         else:
             os.environ[LOOPBACK_SWITCH] = old_env
-    started = [(pid, st) for pid, st in _descendants(os.getpid()) if pid not in before and _is_ray(pid)]
-    _watchdog = _start_watchdog(started)
 
 
 def shutdown_local() -> None:
