@@ -70,8 +70,11 @@ def _unzigzag(z: np.ndarray) -> np.ndarray:
 
 
 def _blosc(level: int, bit: bool):
-    from numcodecs import Blosc
+    from numcodecs import Blosc, blosc
 
+    # one thread per call: a loader runs one process per core, and Blosc's global thread pool does not
+    # survive a fork (numcodecs issue 41); the planes are small, threads would not pay anyway
+    blosc.use_threads = False
     return Blosc(cname="zstd", clevel=level, shuffle=Blosc.BITSHUFFLE if bit else Blosc.SHUFFLE, blocksize=0)
 
 
@@ -133,7 +136,6 @@ def encode_points(chunk: np.ndarray, level: int = 3) -> bytes:
 
 def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
     """Inverse of ``encode_points``: bytes -> array of ``shape`` (..., H, W, 3) and ``dtype``."""
-    from numcodecs import Blosc
 
     dtype = np.dtype(dtype)
     buf = memoryview(buf)
@@ -152,7 +154,7 @@ def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dty
     pos += 4 * (w + h)
     ut = _UINT[itemsize]
     res = []
-    blosc = Blosc()
+    blosc = _blosc(0, False)  # decoding needs no parameters; this also pins one thread
     for _ in range(3):
         (n,) = struct.unpack_from("<I", buf, pos)
         pos += 4

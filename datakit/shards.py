@@ -185,14 +185,19 @@ def write_shard(
 # --- reading ----------------------------------------------------------------------------------------------
 
 
-def _check_location(shard: str, group: str) -> str:
-    """The shard's key under the root; a shard path leaving the root or a group that is not a name is refused."""
+def _shard_key(shard: str) -> str:
+    """The shard's key under the dataset root; a path leaving the root (``..``, absolute) is refused."""
     try:
-        key = check_key(shard)
+        return check_key(shard)
     except ValueError as exc:
         raise ValueError(
             f"shard path {shard!r} refused: {exc} (shard paths are relative to the dataset root)"
         ) from exc
+
+
+def _check_location(shard: str, group: str) -> str:
+    """``_shard_key``, and the group must be a plain subgroup name."""
+    key = _shard_key(shard)
     if not isinstance(group, str) or not group or "/" in group or "\\" in group or group in (".", ".."):
         raise ValueError(f"group {group!r} of shard {shard!r} is not a subgroup name")
     return key
@@ -226,7 +231,8 @@ class ShardReader:
         return self.store.join(key) if self.store is not None else self.root.rstrip("/") + "/" + key
 
     def format_version(self, shard: str) -> int:
-        key = _check_location(shard, "r")
+        """The shard's ``shard_format_version`` (1 if absent); an unknown version is refused clearly."""
+        key = _shard_key(shard)
         v = self._versions.get(key)
         if v is None:
             if self.store is not None:
