@@ -3,8 +3,9 @@
 Measured on 512x512 procedural samples (``pipelines/bench_convert.py``, docs/decisions.md): format 1 stored
 points as interleaved float16 + zstd (1.03 MB a sample) and the image as raw bytes + zstd (0.64 MB), 2.7x the
 raw PNGs. Both codecs here are lossless on what they are given (the float16 or float32 points, the uint8
-image); each is a zarr v3 array -> bytes codec, registered with zarr under its name so that zarr's own API
-reads the same stores, and decoded with plain numpy + numcodecs by ``datakit.shards``' direct reader.
+image); each is a zarr v3 array -> bytes codec, registered with zarr under its name
+(``register_zarr_codecs()``) so that zarr's own API reads the same stores, and decoded with plain numpy +
+numcodecs by the direct reader (``datakit.shard_direct``).
 
 ``datakit.pointmap`` (chunk (..., H, W, 3), float16 or float32). Per coordinate plane, the float bits (as
 unsigned integers of the same width) are predicted:
@@ -332,6 +333,12 @@ def _zarr_codecs() -> tuple[type, type]:
 
 
 _CODECS: tuple[type, type] | None = None
+
+
+def register_zarr_codecs() -> None:
+    """Register ``datakit.pointmap`` and ``datakit.image`` with zarr, so that plain ``zarr.open_group`` reads
+    format-2 shards (``datakit.shards`` does this itself before it hands a shard to zarr)."""
+    _zarr_codecs()
 
 
 def zarr_codecs(points_level: int = 3, image: ImageCodecSpec = ImageCodecSpec()) -> tuple[Any, Any]:

@@ -96,6 +96,10 @@ def _dataset(tmp_path: Path) -> tuple[Path, list[tuple[str, str, int]]]:
 def test_direct_reader_equals_zarr_on_every_layout(tmp_path: Path) -> None:
     import zarr
 
+    from datakit.shard_codecs import register_zarr_codecs
+
+    register_zarr_codecs()  # all plain zarr needs to read format 2
+
     out, where = _dataset(tmp_path)
     fast, ref = ShardReader(out), ShardReader(out, direct=False)
     dtypes, fills, versions = set(), 0, set()
