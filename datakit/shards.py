@@ -376,11 +376,15 @@ class ShardCache:
         self.capacity = capacity
         self.direct = direct
         self._readers: dict[str, ShardReader] = {}
+        self._lock = threading.Lock()  # read-ahead threads share the cache
 
     def reader(self, root: str) -> ShardReader:
         r = self._readers.get(root)
         if r is None:
-            r = self._readers[root] = ShardReader(root, direct=self.direct, capacity=self.capacity)
+            with self._lock:
+                r = self._readers.get(root)
+                if r is None:
+                    r = self._readers[root] = ShardReader(root, direct=self.direct, capacity=self.capacity)
         return r
 
     def arrays(self, root: str, shard: str, group: str) -> tuple[Any, Any, Any]:
