@@ -121,6 +121,7 @@ def test_direct_reader_equals_zarr_on_every_layout(tmp_path: Path) -> None:
     # 3 black empty samples (image, points, mask unwritten) + 1 empty one with an image: chunks zarr never
     # wrote, read as the fill value
     assert fills == 3 * 3 + 2
+    assert verify(out, progress=False).ok  # both formats, every dtype and codec, fill chunks: all verify
 
 
 def test_format_2_round_trip_and_precision(tmp_path: Path) -> None:
