@@ -66,11 +66,11 @@ def _dataset(tmp_path: Path) -> tuple[Path, list[tuple[str, str, int]]]:
     """Shards of every kind under one root: float16, float32 (forced and by overflow), JPEG images, format 1,
     and fill-value chunks (a black image, a sample with no valid and no sky pixel)."""
     out = tmp_path / "ds"
-    far = coord_sample("f", 0)
+    far = coord_sample("f", 40)
     far.points[0, 0, 2] = 70000.0  # overflows float16: stored as float32
     mixed = [
         far,
-        coord_sample("f", 1, sky_rows=3, invalid_cols=2),
+        coord_sample("f", 41, sky_rows=3, invalid_cols=2),
         _empty_sample(2),
         _empty_sample(3, black=False),
     ]
