@@ -300,7 +300,7 @@ class ShardReader:
         Each entry is the sample's arrays or the exception that reading it raised (one bad sample never
         fails the others)."""
         results: list[Any] = [None] * len(items)
-        plans: list[tuple[int, tuple[Any, ...], tuple[str, str, int]]] = []
+        plans: list[tuple[int, tuple[Any, ...], tuple[str, str, int], list[int | None]]] = []
         requests: list[tuple[str, int, int]] = []
         for j, (shard, group, index) in enumerate(items):
             try:
