@@ -61,6 +61,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import os
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -291,6 +292,10 @@ class PointMapStream(IterableDataset):
     ``steps``: stop after this many per-rank batches (None: endless when training).
     ``epoch_size``: samples per epoch, overriding the mixture spec's (default: the total number of rows).
     """
+
+    # Inside DataLoader workers, batches are allocated in shared memory (only a handle crosses the process
+    # boundary); False lets torch copy them there at send time (the benchmark's reference).
+    share_batches: bool = True
 
     def __init__(
         self,
@@ -560,8 +565,9 @@ class PointMapStream(IterableDataset):
         size = self.resolution
         # written per sample straight into the contract's layout (uint8 image, points as stored): no conversion
         # pass and no batch-sized temporaries on the worker; pointdit.batch.to_device widens on the device
-        image_t = torch.empty((n, 3, size, size), dtype=torch.uint8)
-        points_t = torch.empty((n, 3, size, size), dtype=torch.float16)
+        shared = self.share_batches and get_worker_info() is not None
+        image_t = _batch_tensor((n, 3, size, size), torch.uint8, shared)
+        points_t = _batch_tensor((n, 3, size, size), torch.float16, shared)
         msk = np.empty((n, size, size), np.uint8)
         ids, datasets = [], []
         keep = np.ones(n, bool)
@@ -574,7 +580,8 @@ class PointMapStream(IterableDataset):
                 keep[j] = False  # evaluation never substitutes: the sample is dropped from its batch
                 continue
             if points.dtype != np.float16 and points_t.dtype == torch.float16:
-                points_t = points_t.float()  # a float32-stored sample: the batch goes float32 (exact widening)
+                # a float32-stored sample: the whole batch goes float32 (the samples so far widen exactly)
+                points_t = _batch_tensor((n, 3, size, size), torch.float32, shared).copy_(points_t)
             sid = self.rows.sample_id(row)
             rng = sample_rng(self.seed, g, sid) if (self.train and cfg.is_random) else None
             augment_into(image, points, mask, cfg, rng, image_t[j].numpy(), points_t[j].numpy(), msk[j])
@@ -583,11 +590,14 @@ class PointMapStream(IterableDataset):
         if not keep.all():
             sel = torch.from_numpy(np.flatnonzero(keep))
             image_t, points_t, msk = image_t[sel], points_t[sel], msk[keep]
+        valid_t, sky_t = (_batch_tensor(msk.shape, torch.bool, shared) for _ in range(2))
+        _mask_bit(msk, MASK_VALID, valid_t.numpy())
+        _mask_bit(msk, MASK_SKY, sky_t.numpy())
         return {
             "image": image_t,
             "points": points_t,
-            "valid": torch.from_numpy(_mask_bit(msk, MASK_VALID)),
-            "sky": torch.from_numpy(_mask_bit(msk, MASK_SKY)),
+            "valid": valid_t,
+            "sky": sky_t,
             "id": ids,
             "dataset": datasets,
             "step": step,
@@ -597,11 +607,27 @@ class PointMapStream(IterableDataset):
         }
 
 
-def _mask_bit(mask: np.ndarray, bit: int) -> np.ndarray:
-    """``(mask & bit) != 0`` as a bool array, 4x faster: the shifted bit is 0 or 1, which is a bool's byte."""
+def _mask_bit(mask: np.ndarray, bit: int, out: np.ndarray) -> np.ndarray:
+    """``out[...] = (mask & bit) != 0`` (bool), 4x faster: the shifted bit is 0 or 1, which is a bool's byte."""
     if bit & (bit - 1) or bit <= 0:
         raise ValueError(f"mask bit {bit} is not a single bit")
-    return np.bitwise_and(np.right_shift(mask, bit.bit_length() - 1), 1).view(np.bool_)
+    raw = out.view(np.uint8)
+    np.right_shift(mask, bit.bit_length() - 1, out=raw)
+    np.bitwise_and(raw, 1, out=raw)
+    return out
+
+
+def _batch_tensor(shape: tuple[int, ...], dtype: torch.dtype, shared: bool) -> torch.Tensor:
+    """An uninitialised batch tensor; in a DataLoader worker, in shared memory from the start.
+
+    Sending a tensor to the trainer's process moves its storage into shared memory, a copy of the whole
+    batch plus fresh pages on every batch, unless it is there already (then only a handle travels):
+    torch's own ``default_collate`` allocates its batches in workers the same way, for the same reason."""
+    if not shared:
+        return torch.empty(shape, dtype=dtype)
+    numel = math.prod(shape)
+    storage = torch.UntypedStorage._new_shared(numel * torch.empty((), dtype=dtype).element_size())
+    return torch.empty((0,), dtype=dtype).set_(storage, 0, shape)
 
 
 class _Unreadable(Exception):

@@ -1,9 +1,10 @@
 """Benchmark evaluation: shorter side to S, centre crop, predict, align (MoGe), score, tabulate (paper Tables 7-9).
 
 For every benchmark of the eval spec and every (init, steps, seed) setting, each sample is predicted from
-the same network, aligned to the ground truth with ``pointdit.metrics`` and scored at full working resolution
-on every GT-valid pixel (``evaluate_sample``: points with scale + xyz shift, depth = z of the prediction with
-its own scale + shift). BF1 is computed on the benchmarks that support it (HAMMER, iBims-1, Booster).
+the same network, aligned to the ground truth (``pointdit.alignment``) and scored (``pointdit.metrics``) at
+full working resolution on every GT-valid pixel (``evaluate_sample``: points with scale + xyz shift, depth = z
+of the prediction with its own scale + shift). BF1 is computed on the benchmarks that support it (HAMMER,
+iBims-1, Booster).
 The prediction's sky filter (norm > 2.9) is not applied: like MoGe's, the protocol scores every GT-valid pixel
 (``max_norm`` turns the filter on and counts the pixels it drops).
 
@@ -47,6 +48,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pointdit.batch import image_to_float
 from pointdit.flow import FlowConfig, sample
 from pointdit.loading import checkpoint_identity, flow_config_from_state, load_model_from_checkpoint
 from pointdit.metrics import evaluate_sample
@@ -67,6 +69,8 @@ DISPLAY_NAMES = {
 }
 MIN_VALID_PX = 16  # fewer GT-valid pixels than this after the crop: counted, not scored
 BASELINE_LABEL = "baseline: fronto-parallel plane"
+# Device types on which precision="bf16" autocasts the network (CPU bf16 matmuls are slow; tests add "cpu").
+BF16_AUTOCAST_DEVICES: tuple[str, ...] = ("cuda",)
 
 
 @dataclass
@@ -292,7 +296,7 @@ def _predict_batch(
         z0 = torch.stack([sample_noise_for(i, setting.seed, h, flow_cfg.noise_scale) for i in ids]).to(device)
     else:
         z0 = torch.zeros(b, 3, h, w, device=device)
-    use_bf16 = device.type == "cuda" and cfg.precision == "bf16"
+    use_bf16 = device.type in BF16_AUTOCAST_DEVICES and cfg.precision == "bf16"
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_bf16):
         return sample_from(model, images, z0, setting.steps, flow_cfg).float()
 
@@ -325,8 +329,8 @@ def evaluate_benchmark(
         if not batch:
             return
         ids = [b[1] for b in batch]
-        images = (
-            torch.from_numpy(np.stack([b[2] for b in batch])).to(device).permute(0, 3, 1, 2).float() / 255
+        images = image_to_float(
+            torch.from_numpy(np.stack([b[2] for b in batch])).to(device).permute(0, 3, 1, 2)
         )
         preds: dict[str, torch.Tensor] = {}
         for s in settings:
@@ -607,7 +611,7 @@ def best_worst_picture(
 ) -> np.ndarray | None:
     """Rows (best k by Rel^p first, then the worst k, worst first) of RGB | GT z | aligned predicted z | error
     under the first setting, each under a label with its rank, Rel^p and id. None if nothing was scored."""
-    from pointdit.metrics import align_points_affine
+    from pointdit.alignment import align_points_affine
     from pointdit.visualize import prediction_grid
 
     setting = cfg.settings()[0]
@@ -628,7 +632,7 @@ def best_worst_picture(
     tiles = []
     for kind, rank, (rel, row, sid) in chosen:
         image, gt, valid = picked[row]
-        img_t = torch.from_numpy(image).to(device).permute(2, 0, 1)[None].float() / 255
+        img_t = image_to_float(torch.from_numpy(image).to(device).permute(2, 0, 1)[None])
         if setting.init == "plane":
             pred = plane_baseline(gt, valid)
         else:

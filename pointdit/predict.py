@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pointdit.batch import image_to_float
 from pointdit.fieldcheck import check_dataclass, checked
 from pointdit.flow import FlowConfig, sample
 from pointdit.loading import flow_config_from_state, load_model_from_checkpoint, resolve_device
@@ -336,7 +337,7 @@ def predict_image(
     if model.grid[0] != model.grid[1]:
         raise ValueError(f"predict needs a square working resolution, the model has grid {model.grid}")
     square, box = letterbox(image, size)
-    x = torch.from_numpy(square).to(device).permute(2, 0, 1)[None].float() / 255.0
+    x = image_to_float(torch.from_numpy(square).to(device).permute(2, 0, 1)[None])
     gen = torch.Generator(device=device).manual_seed(int(seed)) if init == "noise" else None
     out = sample(model, x, steps=steps, init=init, generator=gen, cfg=flow_cfg)
     keep_sq = filter_prediction(out, MAX_NORM)[0].cpu().numpy()

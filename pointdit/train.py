@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from pointdit import checkpoint as ckpt
+from pointdit.batch import to_device
 from pointdit.configs import get_config
 from pointdit.distributed import (
     DistInfo,
@@ -48,6 +49,10 @@ from pointdit.flow import FlowConfig, camera_in_normalized_frame, training_loss
 from pointdit.model import PointDiT, build_model, flops_breakdown
 from pointdit.normalize import normalize_points
 from pointdit.train_config import TrainConfig
+
+# Device types on which run.precision="bf16" turns bf16 autocast on. Not the CPU: without AMX its bf16 matmuls
+# are slower than fp32. Tests add "cpu" to run the CUDA path's mixed precision through this same loop.
+BF16_AUTOCAST_DEVICES: tuple[str, ...] = ("cuda",)
 
 
 class FlowLoss(nn.Module):
@@ -75,14 +80,19 @@ def sample_seed(seed: int, step: int, sample_id: str) -> int:
 def draw_time_and_noise(
     ids: list[str], shape: tuple[int, int, int], seed: int, step: int, flow: FlowConfig, device: torch.device
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-sample t and eps, each from its own generator (independent of batch composition)."""
+    """Per-sample t and eps, each from its own generator (independent of batch composition).
+
+    On CUDA the generators live on the GPU: eps is drawn where it is used, with no host-side randn (a CPU
+    generator fills ~50 ms of noise per 512x512 sample, seconds per step) and no pageable host->device copy
+    (which would make the host wait for the GPU every step). Each device's draws are reproducible on it."""
     from pointdit.flow import sample_noise, sample_t
 
+    gen_device = device if device.type == "cuda" else torch.device("cpu")
     ts, eps = [], []
     for sid in ids:
-        g = torch.Generator().manual_seed(sample_seed(seed, step, sid))
-        ts.append(sample_t(1, flow, g, "cpu"))
-        eps.append(sample_noise((1, *shape), flow, g, "cpu"))
+        g = torch.Generator(device=gen_device).manual_seed(sample_seed(seed, step, sid))
+        ts.append(sample_t(1, flow, g, gen_device))
+        eps.append(sample_noise((1, *shape), flow, g, gen_device))
     return torch.cat(ts).to(device), torch.cat(eps).to(device)
 
 
@@ -102,16 +112,15 @@ class TrainResult:
 
 
 def build_stream(cfg: TrainConfig, info: DistInfo, train: bool = True):
-    from datakit.augment import AugmentConfig
+    from datakit.augment import PRESETS, AugmentConfig
     from datakit.stream import PointMapStream
 
     if cfg.data.global_batch % info.world_size:
         raise ValueError(
             f"data.global_batch {cfg.data.global_batch} is not divisible by {info.world_size} ranks"
         )
-    presets = {"stage1": AugmentConfig.stage1, "stage2": AugmentConfig.stage2, "none": AugmentConfig.none}
-    if cfg.data.augment not in presets:
-        raise ValueError(f"data.augment must be one of {sorted(presets)}, got {cfg.data.augment!r}")
+    if cfg.data.augment not in PRESETS:
+        raise ValueError(f"data.augment must be one of {sorted(PRESETS)}, got {cfg.data.augment!r}")
     return PointMapStream(
         cfg.data.source,
         resolution=cfg.model.resolution,
@@ -119,7 +128,7 @@ def build_stream(cfg: TrainConfig, info: DistInfo, train: bool = True):
         rank=info.rank,
         world_size=info.world_size,
         train=train,
-        augment=presets[cfg.data.augment](),
+        augment=AugmentConfig.preset(cfg.data.augment),
         batch_size=cfg.data.global_batch // info.world_size,
         epoch_size=cfg.data.epoch_size,
     )
@@ -231,7 +240,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
 
     if cfg.run.compile:
         wrapped = torch.compile(wrapped)
-    use_bf16 = device.type == "cuda" and cfg.run.precision == "bf16"
+    use_bf16 = device.type in BF16_AUTOCAST_DEVICES and cfg.run.precision == "bf16"
 
     loader = torch.utils.data.DataLoader(
         stream,
@@ -251,10 +260,9 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
     model.train()
     while step < total_steps:
         batch = next(it)
-        image = batch["image"].to(device, non_blocking=True)
-        points = batch["points"].to(device, non_blocking=True)
-        valid = batch["valid"].to(device, non_blocking=True)
-        sky = batch["sky"].to(device, non_blocking=True)
+        # uint8 image / float16 points across the loader's process boundary, widened on the device
+        on_device = to_device(batch, device)
+        image, points, valid, sky = (on_device[k] for k in ("image", "points", "valid", "sky"))
         stream.observe(batch)  # position and per-worker skip counts, for the log and the checkpoint
         skipped = stream.skipped
         norm = normalize_points(points, valid, sky)

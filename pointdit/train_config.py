@@ -18,6 +18,7 @@ from typing import Any
 
 import yaml
 
+from datakit.augment import DEFAULT_TRAIN_PRESET, PRESETS
 from pointdit.fieldcheck import Rule, build, check_dataclass, checked
 from pointdit.flow import FlowConfig
 
@@ -34,7 +35,7 @@ FLOW_RULES: dict[type, dict[str, Rule]] = {
         "noise_scale": Rule(gt=0),
     }
 }
-AUGMENT_PRESETS = ("stage1", "stage2", "none")
+AUGMENT_PRESETS = PRESETS  # the names are defined once, beside the presets (datakit.augment)
 
 
 @dataclass
@@ -50,7 +51,7 @@ class DataSection:
     source: str = ""  # mixture parquet (datakit mix) or one dataset's manifest.parquet / output dir
     global_batch: int = checked(16, ge=1)  # summed over ranks; per-rank batch = global_batch / world_size
     num_workers: int = checked(0, ge=0)
-    augment: str = checked("stage2", choices=AUGMENT_PRESETS)
+    augment: str = checked(DEFAULT_TRAIN_PRESET, choices=AUGMENT_PRESETS)
     epoch_size: int | None = checked(None, ge=1)  # samples per epoch; None = samples in the source
 
 

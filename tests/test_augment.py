@@ -7,14 +7,20 @@ import numpy as np
 import pytest
 
 from datakit.augment import (
+    PRESETS,
     AugmentConfig,
     Window,
+    adjust_brightness,
+    adjust_contrast,
+    adjust_hue,
     apply_window,
     augment,
+    augment_into,
     autocontrast,
     equalize,
     grayscale,
     jpeg,
+    permute_channels,
     photometric,
     plan_window,
     sample_rng,
@@ -202,3 +208,75 @@ def test_config_validation() -> None:
     with pytest.raises(ValueError, match="preset"):
         AugmentConfig.preset("stage3")
     assert not AugmentConfig.none().is_random and AugmentConfig.stage1().is_random
+
+
+ALL_ON = AugmentConfig(
+    allow_native=True, blur_p=1, autocontrast_p=1, equalize_p=1, channel_permute_p=1, jpeg_p=1, grayscale_p=0
+)
+
+
+@pytest.mark.parametrize("stored", [np.float16, np.float32])
+def test_augment_into_writes_what_augment_returns(stored) -> None:
+    """The loader's path (channel planes straight into the batch) equals the reference, bit for bit, for every
+    preset and every op on; into float32 slots a float16 sample widens exactly; and it is deterministic."""
+    rng = np.random.default_rng(4)
+    cases = [((40, 56), 32), ((56, 40), 48), ((30, 30), 30), ((64, 96), 40)]  # down, up, native, crops
+    for (h, w), size in cases:
+        image = cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (5, 5), 1.0)
+        points = (rng.standard_normal((h, w, 3)) * 30).astype(stored)
+        points[:3] = 0  # zeros negate to -0.0 under a flip, in both paths
+        mask = rng.integers(0, 4, (h, w), dtype=np.uint8)
+        for cfg in [AugmentConfig.preset(n) for n in PRESETS] + [ALL_ON]:
+            for pos in range(6):
+
+                def key(cfg=cfg, pos=pos, size=size) -> np.random.Generator | None:
+                    return sample_rng(2, pos, f"s{size}") if cfg.is_random else None
+
+                img, pts, msk, win = augment(image, points, mask, size, cfg, key())
+                outs = []
+                for dtype in (stored, np.float32):
+                    oi, om = np.empty((3, size, size), np.uint8), np.empty((size, size), np.uint8)
+                    op = np.full((3, size, size), np.nan, dtype)
+                    assert augment_into(image, points, mask, cfg, key(), oi, op, om) == win
+                    np.testing.assert_array_equal(oi, img.transpose(2, 0, 1))
+                    np.testing.assert_array_equal(om, msk)
+                    ref = np.ascontiguousarray(pts.transpose(2, 0, 1)).astype(dtype)
+                    assert op.tobytes() == ref.tobytes()  # bits, so -0.0 and 0.0 are told apart
+                    outs.append(oi)
+                np.testing.assert_array_equal(outs[0], outs[1])  # same (seed, position, id): same output
+    with pytest.raises(ValueError, match="augment_into: outputs"):
+        augment_into(image, points, mask, ALL_ON, None, oi[:2], op, om)
+
+
+def test_fast_photometric_paths_equal_their_definitions() -> None:
+    """The cv2 fast paths compute exactly the per-value definitions (tables over all 256 values)."""
+    rng = np.random.default_rng(0)
+    every = np.repeat(np.arange(256, dtype=np.uint8), 3).reshape(1, 256, 3)
+    img = np.concatenate([np.repeat(every, 8, axis=0), rng.integers(0, 256, (24, 256, 3), dtype=np.uint8)])
+    ramp = np.arange(256, dtype=np.float32)
+    gray_mean = float(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).mean())
+    for _ in range(200):
+        f = float(rng.uniform(0.9, 1.1))
+        bright = np.clip(np.rint(ramp * f), 0, 255).astype(np.uint8)
+        np.testing.assert_array_equal(adjust_brightness(img, f), cv2.LUT(img, bright))
+        contrast = np.clip(np.rint(ramp * f + (1.0 - f) * gray_mean), 0, 255).astype(np.uint8)
+        np.testing.assert_array_equal(adjust_contrast(img, f), cv2.LUT(img, contrast))
+    for shift in (-0.05, -0.013, 0.0, 0.02, 0.05, 0.5):
+        hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV_FULL)
+        hsv[..., 0] = (hsv[..., 0].astype(np.int64) + round(shift * 256)) % 256  # a turn is 256 hue steps
+        np.testing.assert_array_equal(adjust_hue(img, shift), cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL))
+    for order in ([2, 0, 1], [1, 2, 0], [0, 2, 1]):
+        np.testing.assert_array_equal(permute_channels(img, np.array(order)), img[..., order])
+    smooth = cv2.GaussianBlur(img, (5, 5), 2.0)
+    for q in (40, 75, 100):
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(smooth[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, q])
+        np.testing.assert_array_equal(jpeg(smooth, q), cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+
+
+def test_presets_are_named_once() -> None:
+    assert PRESETS == ("stage1", "stage2", "none")
+    for name in PRESETS:
+        assert AugmentConfig.preset(name) == getattr(AugmentConfig, name)()
+    from pointdit.train_config import AUGMENT_PRESETS
+
+    assert AUGMENT_PRESETS is PRESETS  # the trainer's config validates against the same tuple

@@ -46,11 +46,16 @@ def _take(stream, n: int, workers: int = 0) -> list[dict]:
     return out
 
 
+CONTRACT = {"image": torch.uint8, "points": torch.float16, "valid": torch.bool, "sky": torch.bool}
+
+
 def _assert_same(a: list[dict], b: list[dict]) -> None:
+    """Bit-identical batches, in the contract's dtypes on both sides (so a worker cannot widen them)."""
     assert len(a) == len(b)
     for x, y in zip(a, b):
         assert x["id"] == y["id"] and x["step"] == y["step"]
-        for key in ("image", "points", "valid", "sky"):
+        for key, dtype in CONTRACT.items():
+            assert x[key].dtype == y[key].dtype == dtype, key
             assert torch.equal(x[key], y[key]), key
 
 
@@ -124,7 +129,7 @@ def test_identical_streams_for_0_1_and_3_workers(data, source: str) -> None:
     make = lambda: PointMapStream(data[source], 16, batch_size=3, seed=5, steps=7)  # noqa: E731
     ref = list(make())
     assert [b["step"] for b in ref] == list(range(7))
-    for workers in (1, 3):
+    for workers in (1, 2, 3):
         got = list(DataLoader(make(), batch_size=None, num_workers=workers))
         _assert_same(ref, got)
         assert sorted({b["worker"] for b in got}) == list(range(workers))
@@ -200,31 +205,77 @@ def test_batch_contract_and_evaluation_transform(tmp_path: Path) -> None:
     batches = list(stream)
     assert [len(b["id"]) for b in batches] == [2, 2, 1] and len(stream) == 3
     b = batches[0]
-    assert b["image"].shape == (2, 3, 12, 12) and b["image"].dtype == torch.float32
-    assert b["points"].shape == (2, 3, 12, 12) and b["points"].dtype == torch.float32
+    # the contract across the process boundary: uint8 image, points as stored (float16 here), bool masks
+    assert b["image"].shape == (2, 3, 12, 12) and b["image"].dtype == torch.uint8
+    assert b["points"].shape == (2, 3, 12, 12) and b["points"].dtype == torch.float16
     assert b["valid"].shape == (2, 12, 12) and b["valid"].dtype == torch.bool and b["sky"].dtype == torch.bool
-    assert 0.0 <= float(b["image"].min()) and float(b["image"].max()) <= 1.0
     assert b["id"] == ["e/scene000/cam0/00000", "e/scene000/cam0/00001"]
+    # the image encodes its pixel (R = column): channels first, the same window as the points
+    assert b["image"][0, 2].eq(0).all() and b["image"][1, 2].eq(1).all()  # B = the sample number
     # shorter side (24) to 12, centre crop: the window is source columns 8..31, every other pixel
-    x = b["points"][0, 0].numpy()
+    x = b["points"][0, 0].float().numpy()
     cols = x + 40 / 2 - 0.5
     assert np.all((cols[~b["sky"][0].numpy()] >= 8) & (cols[~b["sky"][0].numpy()] <= 31))
     # centre-aligned nearest neighbour: output column j samples source column 8 + 2 j + 1
     np.testing.assert_allclose(cols[6], 8 + 2 * np.arange(12) + 1)
+    geo = b["valid"][0].numpy()
+    assert (
+        geo.sum() > 100 and np.abs(b["image"][0, 0].numpy()[geo] - cols[geo]).max() <= 1.0
+    )  # R = its column
     # sky: the top 3 source rows -> the top 1.5 output rows; sky points are zero; masks are disjoint
     sky = b["sky"][0].numpy()
     assert sky[0].all() and not sky[2:].any()
-    assert np.all(b["points"][0].numpy()[:, sky] == 0)
+    assert np.all(b["points"][0].float().numpy()[:, sky] == 0)
     assert not (b["valid"] & b["sky"]).any()
     # training batches: flips negate X, so X still increases from left to right in every valid row
     train = PointMapStream(ds, 12, batch_size=5, seed=2, steps=4, augment="stage1")
     for tb in train:
         for k in range(tb["points"].shape[0]):
             v = tb["valid"][k].numpy()
-            xr = tb["points"][k, 0].numpy()
+            xr = tb["points"][k, 0].float().numpy()
             for r in range(4, 12):
                 xs = xr[r][v[r]]
                 assert np.all(np.diff(xs) >= 0)
+
+
+def test_points_cross_in_their_stored_dtype_and_values(tmp_path: Path) -> None:
+    from datakit.augment import AugmentConfig, augment
+    from tests.fixtures.shards import coord_sample
+
+    far = coord_sample("p", 0, 24, 40)
+    far.points[5, 20, 2] = 70000.0  # beyond float16: its shard group is stored as float32
+    samples = [far] + [coord_sample("p", i, 24, 40) for i in range(1, 5)]
+    ds = write_dataset(
+        tmp_path / "p", "p", 0, samples=samples, shard_size=2
+    )  # rows 0, 1 float32; 2.. float16
+    stream = PointMapStream(ds, 16, batch_size=3, train=False)
+    stored = [stream.read_row(i)[1].dtype for i in range(5)]
+    assert stored == [np.float32] * 2 + [np.float16] * 3
+    batches = list(stream)
+    # float16 only when every sample of the batch is stored so; one float32 sample widens its batch
+    assert [b["points"].dtype for b in batches] == [torch.float32, torch.float16]
+    for b in batches:
+        for k, sid in enumerate(b["id"]):
+            row = int(sid.rsplit("/", 1)[1])
+            image, points, mask = stream.read_row(row)
+            ref_img, ref_pts, _, _ = augment(image, points, mask, 16, AugmentConfig.none(), None)
+            got = b["points"][k].permute(1, 2, 0).numpy()
+            if got.dtype == ref_pts.dtype:  # the stored bits, untouched
+                assert got.tobytes() == np.ascontiguousarray(ref_pts).tobytes()
+            np.testing.assert_array_equal(got.astype(np.float32), ref_pts.astype(np.float32))
+            np.testing.assert_array_equal(b["image"][k].permute(1, 2, 0).numpy(), ref_img)
+    assert float(batches[0]["points"][0, 2].max()) == 70000.0  # not rounded to float16's inf / 65504
+    # and through DataLoader workers (shared-memory batches) the dtypes and bits are the same
+    train = lambda: PointMapStream(ds, 16, batch_size=1, seed=4, steps=5, augment="stage2")  # noqa: E731
+    a, b = list(train()), list(DataLoader(train(), batch_size=None, num_workers=2))
+    assert [x["points"].dtype for x in a] == [x["points"].dtype for x in b]
+    assert (
+        sorted(str(x["points"].dtype) for x in a) == ["torch.float16"] * 3 + ["torch.float32"] * 2
+    )  # one epoch
+    for x, y in zip(a, b):
+        assert x["image"].dtype == y["image"].dtype == torch.uint8
+        for key in ("image", "points", "valid", "sky"):
+            assert torch.equal(x[key], y[key]), key
 
 
 def test_direct_shard_reads_equal_zarr_and_fail_loudly(tmp_path: Path) -> None:
