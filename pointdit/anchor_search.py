@@ -8,7 +8,7 @@ forces the shift to map p_k onto q_k, leaving the convex, piecewise-linear objec
 minimised exactly by a weighted median (``weighted_l1_scale``); the anchor with the lowest minimum wins. Solving
 every anchor is an N x DN argsort (N <= 4096). The same argmin comes from far less work:
 
-1. Incumbent: 16 spread anchors solved exactly, then the 16 best anchors at the incumbent's scale.
+1. Incumbent: 8 anchors spread over the samples, solved exactly.
 2. Bounds for all anchors at once: at any scale s, one argsort of u = s p - q per coordinate plus prefix sums give
    f_k(s) and a subgradient for every k (``objective_at_scales``). Convexity turns values and subgradients at a
    sorted set of scales into a lower bound of each anchor's minimum (``lower_bounds``). An anchor whose bound
@@ -21,12 +21,14 @@ every anchor is an N x DN argsort (N <= 4096). The same argmin comes from far le
 
 Because dropped anchors are provably beaten (by more than a round-off tolerance) and the survivors' losses come
 from the same routine as the exhaustive search, the winner, its weighted-median term and hence the scale and shift
-are the exhaustive search's, bit for bit. Two shortcuts trade this for anchors tied to round-off: an incumbent
-objective below 1e-10 of sum(w |q|) (an exact prediction: every anchor is optimal) is returned as is, and so are
-survivors that the bounds pin to within 1e-12 of their minimum (a float-rounded exact prediction).
+are the exhaustive search's, bit for bit. One shortcut trades this for anchors tied to round-off: an incumbent
+objective below 1e-10 of sum(w |q|) (an exact prediction, where every anchor is optimal) is returned as is.
+Exact ties are otherwise broken as argmin does (lowest anchor index); ties inside a weighted median (equal ratios)
+give the same scale whichever tied term is picked, except in the flat case of a constant prediction, where the
+scale is arbitrary and the aligned map the same.
 
 Everything runs in torch on the samples' device; only the sorts go through numpy on CPU (its SIMD argsort is
-about 5x torch's on CPU), and on an accelerator ``torch.argsort`` sorts in place on the device.
+about 5x torch's on CPU), and on an accelerator ``torch.argsort`` sorts on the device.
 """
 
 from __future__ import annotations
@@ -260,10 +262,6 @@ def _pruned_search(
         survivors, es, gs, lb, at = survivors[keep], es[:, keep], gs[:, keep], lb[keep], at[keep]
         if len(survivors) * n * p.shape[1] <= _EXACT_ELEMENTS:
             break
-        # Every survivor's bound is within 1e-12 (relative to the weights) of a value it attains: they are ties
-        # to round-off (a float-rounded exact prediction). Take the first of the best instead of solving them all.
-        if float((es.min(dim=0).values - lb).max()) <= 1e-12 * typical:
-            return int(survivors[es.min(dim=0).values.argmin()]), _term_of(p, q, w, survivors, es)
         stalled = stalled + 1 if len(survivors) > 0.8 * previous else 0
         previous = len(survivors)
         new = _next_scales(at, scales)
@@ -281,14 +279,6 @@ def _pruned_search(
             break
         best = solved.solve(survivors[start : start + _EXACT_BLOCK])
     return solved.winner()
-
-
-def _term_of(
-    p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, survivors: torch.Tensor, es: torch.Tensor
-) -> int:
-    """Median term of the best tied survivor (its exact solve, for the scale it implies)."""
-    k = survivors[es.min(dim=0).values.argmin()].reshape(1)
-    return int(exact_anchors(p, q, w, k)[1][0])
 
 
 def _ratio_spread(p: torch.Tensor, q: torch.Tensor, w: torch.Tensor, anchor: int) -> float:

@@ -383,3 +383,24 @@ def test_lowres_samples_are_the_indexed_pixels():
     r, c, v = A.masked_nearest_resize_index(mask)
     (got,) = A.lowres_samples(torch.from_numpy(mask), torch.from_numpy(x))
     assert np.array_equal(got.numpy(), x[r[v], c[v]])
+
+
+def test_exact_ties_between_different_lines_go_to_the_lowest_anchor_like_argmin():
+    """300 anchors with exactly equal (integer) losses but different lines: the exhaustive search's argmin takes the
+    first, and so must the fast search (another tied anchor would give another scale and shift)."""
+    rng = np.random.default_rng(0)
+    p = np.repeat([0.0, 1.0], 150)
+    q = np.concatenate(
+        [np.repeat([0.0, 1.0], 75), np.repeat([3.0, 5.0], 75)]
+    )  # optimal b in [0, 1], a + b in [3, 5]
+    perm = rng.permutation(300)
+    pt, qt, w = torch.tensor(p[perm, None]), torch.tensor(q[perm, None]), torch.ones(300, dtype=torch.float64)
+    loss, _ = S.exact_anchors(pt, qt, w, torch.arange(300))
+    assert bool((loss == loss.min()).all())  # every anchor ties exactly ...
+    s_ref, t_ref = _exhaustive(pt, qt, w, 1e-7)
+    s, t = S.anchor_search(pt, qt, w, zero_denominator=1e-7)
+    assert float(s) == float(s_ref) and torch.equal(t, t_ref)
+    last = S.pair_scale(pt, qt, 299, int(S.exact_anchors(pt, qt, w, torch.tensor([299]))[1][0]), 1e-7)
+    assert float(last) != float(s_ref) or not torch.equal(
+        qt[299] - last * pt[299], t_ref
+    )  # ... on other lines
