@@ -17,6 +17,7 @@ import queue
 import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 
@@ -115,3 +116,79 @@ def main(argv: list[str] | None = None) -> None:
 
 if __name__ == "__main__":
     main()
+
+
+# --- the loader from the S3 server against local disk (``bench_loader --source s3``) ----------------------
+
+
+def loader_s3_vs_local(
+    datasets: dict[int, Any], samples: int, batch: int, repeats: int, workers: int, prefetch: int = 2
+) -> list[dict]:
+    """Loader samples/s (full augmentation, wall time of the consumer) from local disk and from the local S3
+    server (the same shards uploaded), side by side: without read-ahead and with ``prefetch`` batches.
+
+    ``datasets``: resolution -> a converted dataset directory. Starts and stops the server itself."""
+    from datakit.storage import open_store, publish_shard
+    from datakit.stream import PointMapStream
+    from tests.s3server import S3Server
+
+    out: list[dict] = []
+    saved = {k: os.environ.get(k) for k in ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")}
+    with S3Server(bucket="bench") as server:
+        os.environ.update(server.env())
+        try:
+            for size, ds in datasets.items():
+                url = f"s3://bench/{ds.name}"
+                publish_shard(open_store(url), ds, "")
+                preset = "stage1" if size <= 256 else "stage2"
+                w = max(1, workers)
+                steps = max(1, samples // batch) * w
+
+                def run(
+                    src: str, p: int, size: int = size, preset: str = preset, steps: int = steps
+                ) -> float:
+                    stream = PointMapStream(
+                        src, size, augment=preset, batch_size=batch, steps=steps, prefetch=p
+                    )
+                    t = time.perf_counter()
+                    for _ in stream.loader(num_workers=workers):
+                        pass
+                    return time.perf_counter() - t
+
+                n = steps * batch
+                cases = [("local disk", str(ds), 0), ("S3, no read-ahead", url, 0)]
+                cases.append((f"S3, read-ahead {prefetch} batches", url, prefetch))
+                cases.append((f"local disk, read-ahead {prefetch}", str(ds), prefetch))
+                best = {}
+                for label, src, p in cases:
+                    run(src, p)  # warm-up (page cache, server)
+                    best[label] = min(run(src, p) for _ in range(repeats))
+                local = best["local disk"]
+                for label, _, _ in cases:
+                    out.append(
+                        {
+                            "resolution": size,
+                            "mode": label,
+                            "samples_per_s": n / best[label],
+                            "x_local": local / best[label],
+                        }
+                    )
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    return out
+
+
+def print_s3_vs_local(results: list[dict], workers: int, batch: int) -> None:
+    print(
+        f"\nloader from the local S3 server (moto on 127.0.0.1, started here) against local disk, same run; "
+        f"full augmentation, DataLoader x{workers}, batch {batch}, wall time, best pass"
+    )
+    head = f"{'S':>4}  {'source':<30} {'samples/s':>10} {'x local':>8}"
+    print(head)
+    print("-" * len(head))
+    for r in results:
+        print(f"{r['resolution']:>4}  {r['mode']:<30} {r['samples_per_s']:>10.1f} {r['x_local']:>8.2f}")

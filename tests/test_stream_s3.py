@@ -87,3 +87,46 @@ def test_manifest_url_streams_like_local(uploaded, s3_env) -> None:
     _assert_same(local, remote)
     # the output "directory" URL works as well as the file's
     _assert_same(local, list(PointMapStream(uploaded["url"] + "/beta", **kw).loader()))
+
+
+def test_relative_roots_resolve_against_the_mixture_location(uploaded, s3_env) -> None:
+    """A mixture kept beside its datasets with relative roots reads from wherever the tree is moved."""
+    import pyarrow as pa
+
+    from datakit.manifest import read_table_at, write_table_at
+
+    spec = parse_spec(SPEC)
+    absolute = build_mixture(spec, uploaded["url"], uploaded["url"] + "/abs.parquet")
+    table = read_table_at(absolute)
+    rel = pa.array([r.rsplit("/", 1)[1] for r in table.column("root").to_pylist()])
+    moved = table.set_column(table.schema.get_field_index("root"), "root", rel)
+    write_table_at(uploaded["url"] + "/rel.parquet", moved.replace_schema_metadata(table.schema.metadata))
+    kw = dict(resolution=16, batch_size=4, seed=9)
+    _assert_same(
+        _take(PointMapStream(absolute, **kw), 2),
+        _take(PointMapStream(uploaded["url"] + "/rel.parquet", **kw), 2),
+    )
+
+
+def test_missing_shard_object_is_named_by_verify_and_skipped_by_the_stream(uploaded, s3_env, caplog) -> None:
+    from datakit.inspect import verify
+
+    url = uploaded["url"] + f"/damaged-{uuid.uuid4().hex[:6]}"
+    store = open_store(url)
+    publish_shard(store, uploaded["local"] / "alpha", "")
+    gone = "shards/shard_00001.zarr/r24x40/points/c/0/0/0/0"
+    assert store.exists(gone)
+    store.delete(gone)
+    result = verify(url, progress=False)
+    assert len(result.problems) == 5  # the five samples of that shard, each named
+    assert all(f"{url}/{gone}: no such object in bucket '{s3_env.bucket}'" in p for p in result.problems)
+    stream = PointMapStream(url, 16, batch_size=7, seed=0, steps=4)
+    with caplog.at_level("WARNING", logger="datakit.stream"):
+        batches = _take(stream, 4)
+    assert all(len(b["id"]) == 7 for b in batches) and stream.skipped > 0  # substituted, counted
+    table = read_manifest(url)
+    lost = {
+        i for i, sh in zip(table.column("id").to_pylist(), table.column("shard").to_pylist()) if "00001" in sh
+    }
+    assert len(lost) == 5 and not lost & {i for b in batches for i in b["id"]}
+    assert "no such object" in caplog.text
