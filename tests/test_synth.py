@@ -241,7 +241,7 @@ def test_write_raw_workers_do_not_change_the_output(tmp_path):
 def test_culling_is_exact(monkeypatch):
     """Screen-rectangle culling of primary rays and tile culling of shadow rays change nothing: the same
     scenes cast against every primitive / every caster without culling give identical results."""
-    import datakit.synth as synth
+    import datakit.synth.render as synth  # the caster looks both helpers up in its own module
 
     culled = [render_scene(seed, H, W, kind) for seed in (1, 4) for kind in ("indoor", "outdoor")]
     shadow_calls = []
@@ -267,3 +267,25 @@ def test_culling_is_exact(monkeypatch):
         np.testing.assert_array_equal(a.image, b.image)
     assert len(shadow_calls) == 4 and all(bad == 0 for _, bad in shadow_calls)
     assert sum(n for n, _ in shadow_calls) > 0
+
+
+def test_the_layout_text_describes_every_file_written(tmp_path):
+    """RAW_LAYOUT is the one description of the raw tree: every file the writer puts down is named in it, the
+    tree's README.txt carries it, and the converter shows it (``datakit sources procedural``)."""
+    from datakit.sources.procedural import ProceduralSource
+    from datakit.synth import RAW_LAYOUT
+
+    write_raw(tmp_path, SynthConfig(n=1, size=(8, 12)), progress=False)
+    names = {p.name for p in tmp_path.rglob("*") if p.is_file()}
+    assert names == {
+        "README.txt",
+        "synth.json",
+        "rgb.png",
+        "depth.png",
+        "sky.png",
+        "intrinsics.json",
+        "meta.json",
+    }
+    assert all(f" {name} " in RAW_LAYOUT for name in names)
+    assert RAW_LAYOUT in (tmp_path / "README.txt").read_text(encoding="utf-8")
+    assert ProceduralSource.layout.startswith(RAW_LAYOUT)

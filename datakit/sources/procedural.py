@@ -1,20 +1,13 @@
-"""procedural: the built-in default dataset, rendered by ``datakit synth`` (``datakit/synth.py``).
+"""procedural: the built-in default dataset, rendered by ``datakit synth`` (the ``datakit.synth`` package).
 
 Why a converter for our own renders: the demo then goes raw files -> convert -> shards -> stream exactly like a
-downloaded dataset, and the layout below is simple enough to write by hand for other synthetic data.
+downloaded dataset, and the layout is simple enough to write by hand for other synthetic data.
 
-Layout (FIRM: we write it, ``datakit.synth.write_raw``): ``<src>/scenes/<scene_id>/`` with ``rgb.png`` (uint8
-RGB), ``depth.png`` (uint16 gray), ``sky.png`` (uint8 gray), ``intrinsics.json`` and an optional ``meta.json``
-(scene description). ``<src>`` may also be the ``scenes/`` folder itself. ``scene_id`` is
-``<split>_<index:06d>``; every scene is one frame of one camera (frame ``"0"``, camera ``"cam0"``).
-
-Encoding (FIRM): ``depth.png`` holds **planar z** (along the optical axis, not along the ray) in millimetres,
-``z = value * depth_scale`` with ``depth_scale = 0.001``; 0 = no depth. The renderer clips outdoor scenes (fog to
-the sky colour, then sky) at a ray length of at most 60 m, so nothing valid exceeds the 65.535 m a uint16 can
-hold; precision is the 0.5 mm rounding. ``sky.png``: 255 = sky, 0 = not sky (indoor scenes have none).
-``intrinsics.json``: ``{"fx", "fy", "cx", "cy", "width", "height", "convention"}``, a pinhole K in pixels in the
-**corner** convention (pixel (r, c) centred at (c + 0.5, r + 0.5)); ``"int-centre"`` is accepted and converted.
-Camera axes: OpenCV (x right, y down, z forward).
+Layout and encoding (FIRM: we write them): ``datakit.synth.layout.RAW_LAYOUT`` is the one description (also
+each tree's README.txt and ``datakit sources procedural``); the file names and ``DEPTH_SCALE`` come from that
+module too. What this reader adds: ``<src>`` may also be the ``scenes/`` folder itself; every scene is one
+frame of one camera (frame ``"0"``, camera ``"cam0"``); ``intrinsics.json`` may also say ``"int-centre"``
+(converted to corner).
 
 Sky rule: the mask (``sky.png`` > 0) is sky; ``valid = depth > 0 & ~sky``. Depth 0 is the sentinel the writer
 puts on sky: a sky pixel with depth > 0 or a non-sky pixel with depth 0 is counted in
@@ -38,16 +31,16 @@ from datakit.geometry import DepthKind, backproject, intrinsics_matrix, to_corne
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import POSITIVE, Discovery, SampleRef, Source
+from datakit.synth.layout import DEPTH_SCALE, META_FILE, RAW_LAYOUT, SCENE_FILES, SCENES_DIR
 
-SCENES_DIR = "scenes"
-FILES = (("rgb", "rgb.png"), ("depth", "depth.png"), ("sky", "sky.png"), ("intrinsics", "intrinsics.json"))
+FILES = SCENE_FILES  # (role, file name) of each scene file, as the writer names them
 
 
 @dataclass
 class ProceduralOptions:
     # fmt: off
-    depth_scale: float = 0.001  # metres per unit of depth.png: millimetres (FIRM: datakit.synth.DEPTH_SCALE)
-    depth_kind: DepthKind = "z"  # depth.png holds planar z (FIRM: datakit.synth renders z); "ray" = distance to the optical centre
+    depth_scale: float = DEPTH_SCALE  # metres per unit of depth.png: millimetres (FIRM: the writer's)
+    depth_kind: DepthKind = "z"  # depth.png holds planar z (FIRM: RAW_LAYOUT); "ray" = distance to the optical centre
     # fmt: on
     checks = {"depth_scale": POSITIVE}  # allowed values (datakit.sources.base.Check)
 
@@ -73,12 +66,10 @@ class ProceduralSource(Source):
     name = "procedural"
     version = "1"
     description = "Built-in procedural indoor/outdoor renders (datakit synth): exact planar z in mm, sky mask, pinhole K"
-    layout = """<src>/scenes/<split>_<index:06d>/rgb.png          uint8 RGB
-<src>/scenes/<split>_<index:06d>/depth.png        uint16, planar z in mm (z_m = v / 1000), 0 = none (sky)
-<src>/scenes/<split>_<index:06d>/sky.png          uint8, 255 = sky
-<src>/scenes/<split>_<index:06d>/intrinsics.json  {"fx","fy","cx","cy","width","height","convention":"corner"}
-<src>/scenes/<split>_<index:06d>/meta.json        optional scene description
-also: <src> = the scenes/ folder itself; written by `datakit synth --out <src>`"""
+    layout = (
+        RAW_LAYOUT
+        + "\nAlso accepted as <src>: the scenes/ folder itself. Written by `datakit synth --out <src>`."
+    )
     sky_rule = "sky.png > 0 is sky (depth is 0 there); valid = depth > 0 and not sky"
     Options = ProceduralOptions
 
@@ -135,7 +126,7 @@ also: <src> = the scenes/ folder itself; written by `datakit synth --out <src>`"
             "depth_scale": opts.depth_scale,
             "counters": {"sky_sentinel_disagree_px": disagree},
         }
-        meta_path = self.path(ref.file("rgb")).parent / "meta.json"
+        meta_path = self.path(ref.file("rgb")).parent / META_FILE
         if meta_path.is_file():
             info = read_json(meta_path)
             for key in ("kind", "fov_x_deg", "pitch_deg", "roll_deg", "split", "index"):
