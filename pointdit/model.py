@@ -162,10 +162,11 @@ class Attention(nn.Module):
 
     def forward(self, x: torch.Tensor, rope: RoPE2D) -> torch.Tensor:
         b, n, d = x.shape
+        # q, k, v: each (B, heads, N, head_dim)
         q, k, v = self.qkv(x).reshape(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        q, k = rope(self.q_norm(q)), rope(self.k_norm(k))
+        q, k = rope(self.q_norm(q)), rope(self.k_norm(k))  # (B, heads, N, head_dim)
         x = F.scaled_dot_product_attention(q, k, v, dropout_p=self.attn_drop if self.training else 0.0)
-        return self.proj_drop(self.proj(x.transpose(1, 2).reshape(b, n, d)))
+        return self.proj_drop(self.proj(x.transpose(1, 2).reshape(b, n, d)))  # (B, N, D)
 
 
 class SwiGLU(nn.Module):
@@ -194,9 +195,9 @@ class JiTBlock(nn.Module):
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
 
     def forward(self, x: torch.Tensor, c: torch.Tensor, rope: RoPE2D) -> torch.Tensor:
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.adaLN_modulation(c).chunk(6, dim=-1)
-        x = x + gate1.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift1, scale1), rope)
-        return x + gate2.unsqueeze(1) * self.mlp(modulate(self.norm2(x), shift2, scale2))
+        shift1, scale1, gate1, shift2, scale2, gate2 = self.adaLN_modulation(c).chunk(6, dim=-1)  # 6 x (B, D)
+        x = x + gate1.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift1, scale1), rope)  # (B, N, D)
+        return x + gate2.unsqueeze(1) * self.mlp(modulate(self.norm2(x), shift2, scale2))  # (B, N, D)
 
 
 class FinalLayer(nn.Module):
@@ -337,15 +338,15 @@ class PointDiT(nn.Module):
 
     def encode_image(self, image: torch.Tensor) -> torch.Tensor:
         """Image (B, 3, H, W) in [0, 1] -> T_c (B, N, C) on the trunk's token grid."""
-        tokens = self.encoder(image)
+        tokens = self.encoder(image)  # (B, H * W / ep ** 2, C) on the encoder's own patch grid
         ep = self.encoder.patch_size
         src = (image.shape[-2] // ep, image.shape[-1] // ep)
         dst = (image.shape[-2] // self.patch_size, image.shape[-1] // self.patch_size)
         if src != dst:  # e.g. trunk patch 32 on DINOv3's 16: average the 2x2 encoder tokens of each patch
-            grid = tokens.transpose(1, 2).reshape(tokens.shape[0], -1, *src)
+            grid = tokens.transpose(1, 2).reshape(tokens.shape[0], -1, *src)  # (B, C, H / ep, W / ep)
             mode = "area" if src[0] >= dst[0] else "nearest"
-            tokens = F.interpolate(grid, size=dst, mode=mode).flatten(2).transpose(1, 2)
-        return tokens
+            tokens = F.interpolate(grid, size=dst, mode=mode).flatten(2).transpose(1, 2)  # (B, N, C)
+        return tokens  # (B, N, C), N = H * W / p ** 2
 
     def forward(
         self,
@@ -366,18 +367,18 @@ class PointDiT(nn.Module):
             if image is None:
                 raise ValueError("PointDiT.forward needs the image or its precomputed tokens (cond)")
             cond = self.encode_image(image)
-        t = torch.as_tensor(t, dtype=torch.float32, device=z_t.device).expand(b)
-        x = self.point_embed(patchify(z_t, p))  # T_z
-        x = self.fuse(torch.cat([cond.to(x.dtype), x], dim=-1)) + self.pos_embed  # T_in -> D
-        c = self.t_embedder(t)
+        t = torch.as_tensor(t, dtype=torch.float32, device=z_t.device).expand(b)  # (B,)
+        x = self.point_embed(patchify(z_t, p))  # T_z (B, N, D), where N = H * W / p ** 2
+        x = self.fuse(torch.cat([cond.to(x.dtype), x], dim=-1)) + self.pos_embed  # (B, N, C + D) -> (B, N, D)
+        c = self.t_embedder(t)  # (B, D)
         if self.global_cond is not None:
-            c = c + self.global_cond(cond.mean(dim=1).to(c.dtype))
+            c = c + self.global_cond(cond.mean(dim=1).to(c.dtype))  # (B, D)
         for block in self.blocks:
             if self.config.grad_checkpoint and self.training:
-                x = checkpoint(block, x, c, self.rope, use_reentrant=False)
+                x = checkpoint(block, x, c, self.rope, use_reentrant=False)  # (B, N, D)
             else:
-                x = block(x, c, self.rope)
-        return unpatchify(self.final_layer(x, c), p, h // p, w // p)
+                x = block(x, c, self.rope)  # (B, N, D)
+        return unpatchify(self.final_layer(x, c), p, h // p, w // p)  # (B, N, 3 p^2) -> (B, 3, H, W)
 
 
 def build_model(config: ModelConfig, device: Any = None, encoder_weights: str | None = None) -> PointDiT:

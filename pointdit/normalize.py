@@ -36,34 +36,35 @@ class NormalizedPoints:
 
 def _fit_axis(coord: torch.Tensor, ratio: torch.Tensor, mask: torch.Tensor, n: torch.Tensor):
     """Least-squares coord = f * ratio + c per image over ``mask``; returns f, c (B,) and a spread flag."""
-    m = mask.to(coord.dtype)
-    mean_r = (ratio * m).sum((1, 2)) / n
-    mean_c = (coord * m).sum((1, 2)) / n
-    dr = (ratio - mean_r[:, None, None]) * m
-    var = (dr * dr).sum((1, 2)) / n
-    cov = (dr * (coord - mean_c[:, None, None])).sum((1, 2)) / n
-    ok = var > 1e-10
-    f = cov / torch.where(ok, var, torch.ones_like(var))
+    m = mask.to(coord.dtype)  # (B, H, W)
+    mean_r = (ratio * m).sum((1, 2)) / n  # (B,)
+    mean_c = (coord * m).sum((1, 2)) / n  # (B,)
+    dr = (ratio - mean_r[:, None, None]) * m  # (B, H, W), 0 outside the mask
+    var = (dr * dr).sum((1, 2)) / n  # (B,)
+    cov = (dr * (coord - mean_c[:, None, None])).sum((1, 2)) / n  # (B,)
+    ok = var > 1e-10  # (B,) bool
+    f = cov / torch.where(ok, var, torch.ones_like(var))  # (B,)
     ok = ok & (f.abs() > 1e-6)
-    return f, mean_c - f * mean_r, ok
+    return f, mean_c - f * mean_r, ok  # (B,), (B,), (B,) bool
 
 
 def sky_directions(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Unit viewing direction of every pixel (B, 3, H, W) from a pinhole fitted to the ``valid`` points."""
     b, _, h, w = points.shape
-    finite = torch.nan_to_num(points, nan=0.0, posinf=0.0, neginf=0.0)
-    x, y, z = finite.unbind(1)
-    front = valid & (z > 1e-6)
-    n = front.sum((1, 2)).clamp_min(1).to(points.dtype)
-    z_safe = torch.where(front, z, torch.ones_like(z))
-    u = (torch.arange(w, device=points.device, dtype=points.dtype) + 0.5).expand(b, h, w)
-    v = (torch.arange(h, device=points.device, dtype=points.dtype) + 0.5)[:, None].expand(b, h, w)
-    fx, cx, ok_x = _fit_axis(u, x / z_safe, front, n)
-    fy, cy, ok_y = _fit_axis(v, y / z_safe, front, n)
-    ok = ok_x & ok_y & (front.sum((1, 2)) >= 2)
+    finite = torch.nan_to_num(points, nan=0.0, posinf=0.0, neginf=0.0)  # (B, 3, H, W)
+    x, y, z = finite.unbind(1)  # each (B, H, W)
+    front = valid & (z > 1e-6)  # (B, H, W) bool: the points the pinhole is fitted to
+    n = front.sum((1, 2)).clamp_min(1).to(points.dtype)  # (B,)
+    z_safe = torch.where(front, z, torch.ones_like(z))  # (B, H, W)
+    # pixel centres: u = column + 0.5, v = row + 0.5
+    u = (torch.arange(w, device=points.device, dtype=points.dtype) + 0.5).expand(b, h, w)  # (B, H, W)
+    v = (torch.arange(h, device=points.device, dtype=points.dtype) + 0.5)[:, None].expand(b, h, w)  # (B,H,W)
+    fx, cx, ok_x = _fit_axis(u, x / z_safe, front, n)  # (B,) each
+    fy, cy, ok_y = _fit_axis(v, y / z_safe, front, n)  # (B,) each
+    ok = ok_x & ok_y & (front.sum((1, 2)) >= 2)  # (B,) bool: the fit is usable
     one = torch.ones_like(fx)
-    fx, fy = torch.where(ok, fx, one), torch.where(ok, fy, one)
-    ray = torch.stack(
+    fx, fy = torch.where(ok, fx, one), torch.where(ok, fy, one)  # (B,)
+    ray = torch.stack(  # (B, 3, H, W): (x/z, y/z, 1) of each pixel centre
         [
             (u - cx[:, None, None]) / fx[:, None, None],
             (v - cy[:, None, None]) / fy[:, None, None],
@@ -72,15 +73,14 @@ def sky_directions(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         dim=1,
     )
     # Fallback for a degenerate fit: the stored point if usable, else the optical axis.
-    peak = finite.abs().amax(1, keepdim=True)
-    stored_ok = torch.isfinite(points).all(1, keepdim=True) & (peak > 0)
-    axis = torch.zeros_like(finite)
+    peak = finite.abs().amax(1, keepdim=True)  # (B, 1, H, W)
+    stored_ok = torch.isfinite(points).all(1, keepdim=True) & (peak > 0)  # (B, 1, H, W) bool
+    axis = torch.zeros_like(finite)  # (B, 3, H, W): the optical axis (0, 0, 1)
     axis[:, 2] = 1.0
-    fallback = torch.where(
-        stored_ok, finite / peak.clamp_min(1e-30), axis
-    )  # rescaled: no overflow in the norm
-    d = torch.where(ok[:, None, None, None], ray, fallback)
-    return d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    # (B, 3, H, W); the stored point rescaled by its peak, so its norm cannot overflow
+    fallback = torch.where(stored_ok, finite / peak.clamp_min(1e-30), axis)
+    d = torch.where(ok[:, None, None, None], ray, fallback)  # (B, 3, H, W)
+    return d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)  # (B, 3, H, W), unit length
 
 
 def normalize_points(
@@ -102,25 +102,25 @@ def normalize_points(
         raise ValueError(
             f"valid {tuple(valid.shape)} and sky {tuple(sky.shape)} must be (B, H, W) = {tuple(points[:, 0].shape)}"
         )
-    points = points.float()
-    sky = sky.bool()
-    stats = valid.bool() & ~sky & torch.isfinite(points).all(1)
-    m = stats[:, None].float()
-    clean = torch.where(stats[:, None], points, torch.zeros_like(points))
-    count = stats.sum((1, 2))
-    n = count.clamp_min(1).float()
-    centroid = (clean * m).sum((2, 3)) / n[:, None]
-    dist = ((clean - centroid[:, :, None, None]).norm(dim=1) * stats).sum((1, 2)) / n
-    usable = (count > 0) & (dist > min_scale)
-    centroid = torch.where(usable[:, None], centroid, torch.zeros_like(centroid))
-    scale = torch.where(usable, dist, torch.ones_like(dist))
+    points = points.float()  # (B, 3, H, W)
+    sky = sky.bool()  # (B, H, W)
+    stats = valid.bool() & ~sky & torch.isfinite(points).all(1)  # (B, H, W): the pixels mu and s come from
+    m = stats[:, None].float()  # (B, 1, H, W)
+    clean = torch.where(stats[:, None], points, torch.zeros_like(points))  # (B, 3, H, W), 0 off stats
+    count = stats.sum((1, 2))  # (B,)
+    n = count.clamp_min(1).float()  # (B,)
+    centroid = (clean * m).sum((2, 3)) / n[:, None]  # (B, 3) mu
+    dist = ((clean - centroid[:, :, None, None]).norm(dim=1) * stats).sum((1, 2)) / n  # (B,) s
+    usable = (count > 0) & (dist > min_scale)  # (B,) bool
+    centroid = torch.where(usable[:, None], centroid, torch.zeros_like(centroid))  # (B, 3)
+    scale = torch.where(usable, dist, torch.ones_like(dist))  # (B,)
 
-    normed = (clean - centroid[:, :, None, None]) / scale[:, None, None, None] * m
-    sky_pts = sky_radius * sky_directions(points, stats)
-    normed = torch.where(sky[:, None], sky_pts, normed)
+    normed = (clean - centroid[:, :, None, None]) / scale[:, None, None, None] * m  # (B, 3, H, W) x_tilde
+    sky_pts = sky_radius * sky_directions(points, stats)  # (B, 3, H, W) on the radius-3 sphere
+    normed = torch.where(sky[:, None], sky_pts, normed)  # (B, 3, H, W)
 
-    weights = torch.where(sky, sky_weight, stats.float())
-    weights = weights * usable[:, None, None]
+    weights = torch.where(sky, sky_weight, stats.float())  # (B, H, W)
+    weights = weights * usable[:, None, None]  # (B, H, W), 0 for a map without statistics
     return NormalizedPoints(
         points=normed, weights=weights, centroid=centroid, scale=scale, valid=stats & usable[:, None, None]
     )
@@ -128,11 +128,11 @@ def normalize_points(
 
 def denormalize(points_norm: torch.Tensor, centroid: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     """x = x_tilde * s + mu, for (B, 3, H, W) maps with (B, 3) centroids and (B,) scales."""
-    return points_norm * scale[:, None, None, None] + centroid[:, :, None, None]
+    return points_norm * scale[:, None, None, None] + centroid[:, :, None, None]  # (B, 3, H, W), metres
 
 
 def filter_prediction(points_norm: torch.Tensor, max_norm: float = 2.9) -> torch.Tensor:
     """Keep-mask (B, H, W) of predicted normalised points: finite with norm <= ``max_norm`` (2.9, just inside
     the radius-3 sky sphere; the rest is sky or beyond and is dropped at inference)."""
-    norm = points_norm.float().norm(dim=1)
-    return torch.isfinite(norm) & (norm <= max_norm)
+    norm = points_norm.float().norm(dim=1)  # (B, H, W)
+    return torch.isfinite(norm) & (norm <= max_norm)  # (B, H, W) bool
