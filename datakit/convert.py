@@ -143,6 +143,7 @@ def _fingerprint(source: Source, plans: list[ShardPlan]) -> str:
 def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
     """Load, validate and write one shard; publish its part file; return rows, failures and counters."""
     out = out_location(out)  # a directory or an object-store URL (datakit.publish)
+    started = time.time()
     samples: list[Sample] = []
     failures: list[dict] = []
     counters: Counter = Counter()
@@ -164,11 +165,10 @@ def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
             )
             rows = [mf.manifest_row(s, st) for s, st in zip(samples, stored, strict=True)]
         part = {"shard": plan.name, "rows": rows, "failures": failures, "counters": dict(counters)}
-        part["node"] = _node_id()  # where it ran (provenance; a cluster test checks every node took work)
+        # where and when it ran (provenance: a cluster test checks every node took work; the bench's timeline)
+        part.update(node=_node_id(), pid=os.getpid(), started=started, seconds=time.time() - started)
         _atomic_write_json(loc(out, PARTS_DIR, f"{plan.name}.json"), part)  # the shard's commit object
-    except (
-        OSError
-    ) as exc:  # a full disk stops the run with one clear line (a sample's fault is recorded above)
+    except OSError as exc:  # a full disk stops the run with one line (a sample's own fault is recorded above)
         if exc.errno == errno.ENOSPC:
             raise DiskFull(f"no space left on device while writing shard {plan.name} under {out}") from None
         raise
@@ -236,7 +236,13 @@ def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfi
     # At most `workers` shards in flight (all cores of the cluster when None): --workers also caps a
     # conversion that joins a shared cluster, and tests can compare 1 and 2 workers in one Ray session.
     limit = cfg.workers or len(todo)
-    queue = list(todo)
+    if started_here and not cfg.address:
+        # Our own session has exactly `workers` CPUs, so Ray already caps the running shards; one more
+        # queued per worker means a worker never idles for the driver's get -> submit round trip.
+        limit *= 2
+    # Largest shards first (a group's last shard is short): the tail, where one worker is left alone with
+    # the final shard, is then as short as it can be. The manifest is written in plan order regardless.
+    queue = sorted(todo, key=lambda plan: -len(plan.refs))
     pending: dict = {}
     try:
         while queue or pending:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -46,6 +47,30 @@ def _point_error(source, refs, out: Path) -> tuple[float, bool, bool]:
     return worst, masks_exact, images_exact
 
 
+def _warm(ray, workers: int) -> None:
+    """Start-up is not conversion: wait until `workers` distinct worker processes have each imported the
+    conversion modules. (A lambda per worker is not enough: two may land on one process while the other is
+    still starting, and the first shard on each worker pays ~1 s of imports; either billed the speed-up a
+    random 1.6-1.9x on 48 samples.)"""
+
+    @ray.remote(num_cpus=1)
+    def ready() -> int:
+        import os
+
+        import zarr  # noqa: F401
+
+        import datakit.convert  # noqa: F401
+        import datakit.sources.procedural  # noqa: F401
+
+        time.sleep(0.2)  # hold the CPU so the next call lands on another worker
+        return os.getpid()
+
+    seen: set[int] = set()
+    deadline = time.time() + 120
+    while len(seen) < workers and time.time() < deadline:
+        seen.update(ray.get([ready.remote() for _ in range(workers)]))
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=48)
@@ -53,12 +78,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--shard-size", type=int, default=8)
     ap.add_argument("--points-dtype", default="float16", choices=("float16", "float32"))
     ap.add_argument("--image-codec", default="lossless", help="lossless (default) or jpeg:Q")
+    ap.add_argument("--repeat", type=int, default=1, help="interleaved 1/2-worker pairs; rates are medians")
     ap.add_argument("--keep", action="store_true", help="keep the temporary folder")
     args = ap.parse_args(argv)
 
     import ray
 
     from datakit.convert import ConvertConfig, convert, plan_shards
+    from datakit.ray_local import init_local, shutdown_local
     from datakit.shards import write_shard
     from datakit.sources import get_source
     from datakit.synth import SynthConfig, write_raw
@@ -83,13 +110,12 @@ def main(argv: list[str] | None = None) -> None:
             )
         floor = len(refs) / (time.perf_counter() - t0)
 
-        rates = {}
-        for workers in (1, 2):
-            out = tmp / f"out_w{workers}"
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        all_rates: dict[int, list[float]] = {1: [], 2: []}
+        for rep, workers in enumerate([1, 2] * args.repeat):  # interleaved: drift hits both alike
+            out = tmp / f"out_w{workers}" if rep < 2 else tmp / f"rep{rep}"
+            init_local(num_cpus=workers)
             try:
-                # warm the workers so Ray's start-up is not billed to the conversion
-                ray.get([ray.remote(lambda: None).remote() for _ in range(workers)])
+                _warm(ray, workers)  # every worker process up, conversion modules imported: not billed
                 t0 = time.perf_counter()
                 report = convert(
                     ConvertConfig(
@@ -103,9 +129,11 @@ def main(argv: list[str] | None = None) -> None:
                         image_codec=args.image_codec,
                     )
                 )
-                rates[workers] = report.converted / (time.perf_counter() - t0)
+                all_rates[workers].append(report.converted / (time.perf_counter() - t0))
             finally:
-                ray.shutdown()
+                shutdown_local()
+        rates = {w: statistics.median(r) for w, r in all_rates.items()}
+        ratios = [b / a for a, b in zip(all_rates[1], all_rates[2])]
         n = len(refs)
         shards = tmp / "out_w1" / "shards"
         stored = _dir_bytes(shards) / n
@@ -125,7 +153,14 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"  datakit convert, 2 Ray workers:             {rates[2]:7.1f} samples/s  ({rates[2] / floor:.2f}x floor)"
         )
-        print(f"  speed-up 2 vs 1 workers:                    {rates[2] / rates[1]:.2f}x")
+        print(
+            f"  speed-up 2 vs 1 workers:                    {rates[2] / rates[1]:.2f}x"
+            + (
+                f"  (median of {len(ratios)} pairs; each: {', '.join(f'{r:.2f}' for r in ratios)})"
+                if args.repeat > 1
+                else ""
+            )
+        )
         print(f"  storage: points {args.points_dtype}, image {args.image_codec}")
         print(
             "  bytes per stored sample:  "
