@@ -23,6 +23,8 @@ import numpy as np
 PixelConvention = Literal["corner", "int-centre"]
 DepthKind = Literal["z", "ray"]
 PIXEL_CONVENTIONS: tuple[str, ...] = ("corner", "int-centre")
+#: what a converter's ``pixel_convention`` option may name (``corner_k`` maps each to the corner convention)
+SOURCE_PIXEL_CONVENTIONS: tuple[str, ...] = ("corner", "int-centre", "one-based")
 
 
 def _offset(convention: str) -> float:
@@ -54,6 +56,20 @@ def to_corner_intrinsics(k: np.ndarray, convention: PixelConvention) -> np.ndarr
     out[0, 2] += shift
     out[1, 2] += shift
     return out
+
+
+def corner_k(k: np.ndarray, convention: str) -> np.ndarray:
+    """``k`` (3x3, as a calibration file gives it in ``convention``) as the float64 corner-convention K every
+    sample stores. ``convention`` is one of ``SOURCE_PIXEL_CONVENTIONS``: the two above, or ``"one-based"``
+    (MATLAB toolboxes: pixel (r, c) at (c + 1, r + 1), i.e. int-centre shifted by one pixel)."""
+    out = np.array(k, dtype=np.float64, copy=True)
+    if convention == "one-based":
+        out[0, 2] -= 1.0
+        out[1, 2] -= 1.0
+        convention = "int-centre"
+    if convention not in PIXEL_CONVENTIONS:
+        raise ValueError(f"unknown pixel convention {convention!r}; expected corner, int-centre or one-based")
+    return to_corner_intrinsics(out, convention)  # type: ignore[arg-type]
 
 
 def pixel_grid(
@@ -122,6 +138,17 @@ def pixel_of(points: np.ndarray, k: np.ndarray, convention: PixelConvention = "c
     """Integer (row, col) of the pixel whose centre a point projects to (nearest)."""
     uv = project(points, k, convention) - _offset(convention)
     return np.stack([np.rint(uv[..., 1]), np.rint(uv[..., 0])], axis=-1).astype(np.int64)
+
+
+def points_from_depth(
+    depth: np.ndarray, valid: np.ndarray, k_corner: np.ndarray, kind: DepthKind = "z"
+) -> np.ndarray:
+    """``backproject`` of only the ``valid`` pixels through a corner-convention K (float32 points, zero
+    elsewhere): the rest get depth 0 first, so sentinels, NaN and inf never enter the arithmetic. The points
+    are exactly those of the K passed (widened to float64), so a converter that stores a float32 K passes
+    that K and its points agree with the stored camera to the last bit."""
+    d = np.where(valid, np.asarray(depth, dtype=np.float64), 0.0)
+    return backproject(d, np.asarray(k_corner, dtype=np.float64), kind, "corner")
 
 
 def ray_distance_to_z(

@@ -8,12 +8,11 @@ import inspect
 import numpy as np
 import pytest
 
-from datakit.geometry import intrinsics_matrix
+from datakit.geometry import corner_k, intrinsics_matrix
 from datakit.sources import get_source
 from datakit.sources._benchmarks import (
     BF1_BENCHMARKS,
     bench_meta,
-    corner_k,
     packaged_split,
     range_mask,
     read_split,

@@ -110,3 +110,28 @@ def test_intrinsics_under_resize_crop_flip() -> None:
 def test_unknown_convention_is_an_error() -> None:
     with pytest.raises(ValueError, match="pixel convention"):
         g.pixel_grid(2, 2, "center")  # type: ignore[arg-type]
+
+
+def test_points_from_depth_back_projects_only_valid_pixels() -> None:
+    """Invalid pixels (NaN, inf, sentinels) come out as zero points; valid ones project back to their pixel centre."""
+    from datakit.geometry import corner_k, intrinsics_matrix, pixel_grid, points_from_depth, project
+
+    k = corner_k(intrinsics_matrix(50.0, 40.0, 15.5, 11.5), "int-centre")
+    depth = np.full((24, 32), 2.5)
+    valid = np.ones_like(depth, dtype=bool)
+    depth[3, 4], depth[5, 6], depth[7, 8] = np.nan, np.inf, -1.0
+    valid[3, 4] = valid[5, 6] = valid[7, 8] = False
+    with np.errstate(invalid="raise", over="raise"):
+        pts = points_from_depth(depth, valid, k, "z")
+    assert pts.dtype == np.float32
+    assert not pts[~valid].any() and np.isfinite(pts).all()
+    np.testing.assert_allclose(pts[valid][:, 2], 2.5, rtol=1e-6)
+    u, v = pixel_grid(24, 32, "corner")
+    np.testing.assert_allclose(project(pts, k)[valid], np.stack([u, v], -1)[valid], atol=1e-4)
+
+
+def test_corner_k_names_an_unknown_convention() -> None:
+    from datakit.geometry import corner_k
+
+    with pytest.raises(ValueError, match="'centre'.*one-based"):
+        corner_k(np.eye(3), "centre")

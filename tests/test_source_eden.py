@@ -7,9 +7,10 @@ import pytest
 
 from datakit.codecs import CodecError, write_mat_v5
 from datakit.convert import ConvertConfig, convert
+from datakit.geometry import corner_k
 from datakit.manifest import read_failures
 from datakit.sources import get_source
-from datakit.sources.eden import EdenSource, k_to_corner, standard_k
+from datakit.sources.eden import EdenSource, standard_k
 from tests.fixtures.eden import K_LEFT, K_RIGHT, H, W, write_eden
 
 # depth is stored float32 (relative rounding 6e-8) and the rays are exact: 1e-6 of the point's norm is a
@@ -100,9 +101,9 @@ def test_k_helpers():
     k = np.array([[10.0, 0, 3.0], [0, 12.0, 2.0], [0, 0, 1]])
     np.testing.assert_array_equal(standard_k(k.T, "auto", "x"), k)
     np.testing.assert_array_equal(standard_k(k, "auto", "x"), k)
-    assert k_to_corner(k, "corner")[0, 2] == 3.0
-    assert k_to_corner(k, "int-centre")[0, 2] == 3.5
-    assert k_to_corner(k, "one-based")[0, 2] == 2.5  # MATLAB centre of pixel 1 at 1
+    assert corner_k(k, "corner")[0, 2] == 3.0
+    assert corner_k(k, "int-centre")[0, 2] == 3.5
+    assert corner_k(k, "one-based")[0, 2] == 2.5  # MATLAB centre of pixel 1 at 1
     with pytest.raises(ValueError, match="3x3"):
         standard_k(np.eye(2), "auto", "x")
 

@@ -16,8 +16,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from datakit.geometry import backproject, to_corner_intrinsics
-
 # Where pixel (row r, col c) has its centre, as a calibration file means it:
 #   "corner":     (c + 0.5, r + 0.5)  COLMAP (ETH3D), renderers, K with cx = W/2 for a centred camera
 #   "int-centre": (c, r)              Bouguet/OpenCV-style zero-based pixel centres
@@ -81,24 +79,6 @@ def read_split(path: Path, min_cols: int, max_cols: int | None = None) -> list[t
 
 
 # --- intrinsics ---------------------------------------------------------------------------------------------
-
-
-def k_from_values(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
-
-
-def corner_k(k: np.ndarray, convention: str) -> np.ndarray:
-    """K (float64) re-expressed in the corner convention every sample stores."""
-    k = np.array(k, dtype=np.float64, copy=True)
-    if convention == "one-based":
-        k[0, 2] -= 1.0
-        k[1, 2] -= 1.0
-        convention = "int-centre"
-    if convention not in ("corner", "int-centre"):
-        raise ValueError(f"unknown pixel convention {convention!r}; expected corner, int-centre or one-based")
-    return to_corner_intrinsics(k, convention)  # type: ignore[arg-type]
-
-
 def parse_floats(path: Path, text: str) -> list[float]:
     """All numbers of a small calibration text (commas, semicolons, brackets and whitespace separate them)."""
     cleaned = text
@@ -148,26 +128,6 @@ def check_same_hw(sample: str, **arrays: np.ndarray) -> tuple[int, int]:
     if len(set(shapes.values())) != 1:
         raise ValueError(f"sample {sample}: resolutions differ: {shapes}")
     return next(iter(shapes.values()))  # type: ignore[return-value]
-
-
-def points_from_depth(
-    depth: np.ndarray, valid: np.ndarray, k_corner: np.ndarray, kind: str = "z"
-) -> np.ndarray:
-    """Back-project through corner-convention K; invalid pixels get depth 0 (no inf/NaN arithmetic)."""
-    d = np.where(valid, np.asarray(depth, dtype=np.float64), 0.0)
-    return backproject(d, k_corner, kind, "corner")  # type: ignore[arg-type]
-
-
-def points_from_rays(depth: np.ndarray, valid: np.ndarray, rays: np.ndarray, kind: str = "z") -> np.ndarray:
-    """Scale arbitrary per-pixel rays (H, W, 3) by z or by ray distance."""
-    d = np.where(valid, np.asarray(depth, dtype=np.float64), 0.0)
-    if kind == "z":
-        scale = d / rays[..., 2]
-    elif kind == "ray":
-        scale = d / np.linalg.norm(rays, axis=-1)
-    else:
-        raise ValueError(f"unknown depth kind {kind!r}; expected 'z' or 'ray'")
-    return (rays * scale[..., None]).astype(np.float32)
 
 
 # --- meta ---------------------------------------------------------------------------------------------------

@@ -2,8 +2,9 @@
 TartanGround, OmniWorld-Game).
 
 Kept private (leading underscore: the registry does not import it as a source) so that each converter module
-still reads like its dataset's documentation, while the few lines every one of them needs (K in the corner
-convention, back-projection of only the valid pixels, shape checks that name the files) exist once.
+still reads like its dataset's documentation, while the few lines every one of them needs (natural sorting,
+folder walks, shape checks that name the files) exist once. K in the corner convention and back-projection of
+only the valid pixels are ``datakit.geometry.corner_k`` / ``points_from_depth``, shared with every converter.
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-from datakit.geometry import backproject, intrinsics_matrix, to_corner_intrinsics
 from datakit.sources.base import Excluded, SampleRef
 
 _DIGITS = re.compile(r"(\d+)")
@@ -25,24 +25,6 @@ def natural_key(text: str) -> tuple:
     """Sort key that orders embedded numbers numerically ("rgb_2" before "rgb_10") and is total."""
     parts = _DIGITS.split(text)
     return tuple((0, int(p), p) if p.isdigit() else (1, 0, p) for p in parts)
-
-
-def corner_k(fx: float, fy: float, cx: float, cy: float, convention: str) -> np.ndarray:
-    """float32 3x3 K in the corner convention from numbers given in ``convention``."""
-    k = to_corner_intrinsics(intrinsics_matrix(float(fx), float(fy), float(cx), float(cy)), convention)  # type: ignore[arg-type]
-    return k.astype(np.float32)
-
-
-def points_from_depth(
-    depth: np.ndarray, valid: np.ndarray, k_corner: np.ndarray, kind: str = "z"
-) -> np.ndarray:
-    """Back-project ``depth`` (planar z or ray distance) through a corner-convention K.
-
-    Non-valid pixels get depth 0 first so sentinels, NaN and inf never enter the arithmetic (their points are
-    zero; the engine zeroes them anyway).
-    """
-    d = np.where(valid, np.asarray(depth, dtype=np.float64), 0.0)
-    return backproject(d, np.asarray(k_corner, dtype=np.float64), kind, "corner")  # type: ignore[arg-type]
 
 
 def check_hw(ref: SampleRef, root: Path, **arrays: np.ndarray) -> tuple[int, int]:

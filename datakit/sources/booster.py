@@ -31,6 +31,7 @@ import numpy as np
 
 from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_npy, read_png_rgb, read_png_u8
+from datakit.geometry import corner_k, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
@@ -38,8 +39,6 @@ from datakit.sources._benchmarks import (
     bench_meta,
     check_k,
     check_same_hw,
-    corner_k,
-    points_from_depth,
     range_mask,
     rel,
 )

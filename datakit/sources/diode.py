@@ -30,15 +30,13 @@ import numpy as np
 
 from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_npy, read_png_rgb
+from datakit.geometry import corner_k, intrinsics_matrix, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
     BenchPixelConvention,
     bench_meta,
     check_same_hw,
-    corner_k,
-    k_from_values,
-    points_from_depth,
     range_mask,
     read_split,
     resolve_split,
@@ -143,7 +141,7 @@ class DiodeSource(Source):
             mask = mask[..., 0]
         hw = check_same_hw(ref.id, rgb=image, depth=depth, mask=mask)
         valid = (mask != 0) & range_mask(depth, o.min_depth, o.max_depth)
-        k = corner_k(k_from_values(o.fx, o.fy, o.cx, o.cy), o.pixel_convention)
+        k = corner_k(intrinsics_matrix(o.fx, o.fy, o.cx, o.cy), o.pixel_convention)
         points = points_from_depth(depth, valid, k, o.depth_kind)
         meta = self.meta(
             ref,

@@ -53,7 +53,7 @@ import numpy as np
 
 from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_json_gz, read_png_float16, read_png_rgb
-from datakit.geometry import PixelConvention, backproject, intrinsics_matrix, to_corner_intrinsics
+from datakit.geometry import PixelConvention, intrinsics_matrix, points_from_depth, to_corner_intrinsics
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import NON_NEGATIVE, Discovery, Excluded, SampleRef, Source
@@ -260,7 +260,7 @@ record paths (image.path, depth.path) are relative to the folder holding the seq
             depth = depth * scale_adj
         valid = np.isfinite(depth) & (depth >= opts.depth_eps)
         k = self.intrinsics(ref)
-        points = backproject(np.where(valid, depth, 0.0), k, "z", "corner")
+        points = points_from_depth(depth, valid, k, "z")
         return Sample(
             image=image,
             points=points,

@@ -51,7 +51,7 @@ import numpy as np
 
 from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_mat, read_png_rgb
-from datakit.geometry import DepthKind, backproject, to_corner_intrinsics
+from datakit.geometry import DepthKind, corner_k, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import NON_NEGATIVE, POSITIVE, Discovery, SampleRef, Source
@@ -91,16 +91,6 @@ class EdenOptions:
         "depth_scale": POSITIVE,
         "sky_min_depth": POSITIVE,
     }
-
-
-def k_to_corner(k: np.ndarray, convention: str) -> np.ndarray:
-    """K given in ``convention`` (corner, int-centre or MATLAB one-based) -> corner convention, float64."""
-    out = np.array(k, dtype=np.float64, copy=True)
-    if convention == "one-based":  # MATLAB: the centre of pixel (1, 1) is at (1, 1)
-        out[0, 2] -= 1.0
-        out[1, 2] -= 1.0
-        convention = "int-centre"
-    return to_corner_intrinsics(out, convention)  # type: ignore[arg-type]
 
 
 def standard_k(k: np.ndarray, layout: str, where: str) -> np.ndarray:
@@ -206,14 +196,14 @@ mode in clear, cloudy, overcast, sunset, twilight; every Depth file is a sample 
                 f"sample {ref.id}: RGB {rgb_path} is {list(image.shape[:2])} but depth {depth_path} is {list(depth.shape)}"
             )
         k_stored, fell_back = self.read_k(cam_path, ref.get("side"))
-        k = k_to_corner(k_stored, opts.pixel_convention)
+        k = corner_k(k_stored, opts.pixel_convention)
         sky = ~np.isfinite(depth) if opts.nonfinite_is_sky else np.zeros(depth.shape, dtype=bool)
         if opts.sky_min_depth is not None:
             with np.errstate(invalid="ignore"):
                 sky |= depth >= opts.sky_min_depth
         with np.errstate(invalid="ignore"):
             valid = np.isfinite(depth) & (depth > 0) & ~sky
-        points = backproject(np.where(valid, depth, 0.0), k, opts.depth_kind, "corner")
+        points = points_from_depth(depth, valid, k, opts.depth_kind)
         meta = self.meta(ref)
         if fell_back:
             meta["counters"] = {"k_right_from_left": 1}

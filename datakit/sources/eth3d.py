@@ -34,16 +34,13 @@ from typing import Literal
 import numpy as np
 
 from datakit.codecs import read_image_rgb
-from datakit.geometry import camera_rays, pixel_grid
+from datakit.geometry import camera_rays, corner_k, intrinsics_matrix, pixel_grid, points_from_rays
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
     BenchPixelConvention,
     bench_meta,
     check_k,
-    corner_k,
-    k_from_values,
-    points_from_rays,
     range_mask,
     read_split,
     resolve_split,
@@ -291,13 +288,13 @@ or Marigold's tar (paths as in the split list):
         if cam.model in PINHOLE_MODELS:
             p = cam.params
             fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if cam.model == "SIMPLE_PINHOLE" else p
-            k = corner_k(check_k(ref.file("cameras"), k_from_values(fx, fy, cx, cy)), o.pixel_convention)
+            k = corner_k(check_k(ref.file("cameras"), intrinsics_matrix(fx, fy, cx, cy)), o.pixel_convention)
             rays = camera_rays(k, cam.height, cam.width, "corner")
             intrinsics = k.astype(np.float32)
         elif cam.model == "THIN_PRISM_FISHEYE":
             params = list(cam.params)
             # the principal-point shift that expresses this convention as corner (0, +0.5 or -0.5 px)
-            shift = corner_k(k_from_values(1, 1, 0, 0), o.pixel_convention)[0, 2]
+            shift = corner_k(intrinsics_matrix(1, 1, 0, 0), o.pixel_convention)[0, 2]
             params[2] += shift
             params[3] += shift
             rays = _cached_fisheye_rays(tuple(params), cam.height, cam.width, o.undistort_iters)
@@ -307,7 +304,11 @@ or Marigold's tar (paths as in the split list):
         ray_ok = np.isfinite(rays).all(axis=-1)
         counters = {"eth3d_ray_failed_px": int(np.count_nonzero(valid & ~ray_ok))}
         valid &= ray_ok
-        points = points_from_rays(depth, valid, np.where(ray_ok[..., None], rays, 1.0), o.depth_kind)
+        points = points_from_rays(
+            np.where(ray_ok[..., None], rays, 1.0),
+            np.where(valid, np.asarray(depth, np.float64), 0.0),
+            o.depth_kind,
+        )
         meta = self.meta(
             ref,
             **bench_meta(

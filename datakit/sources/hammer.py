@@ -29,6 +29,7 @@ from typing import Literal
 import numpy as np
 
 from datakit.codecs import read_png_rgb, read_png_u16
+from datakit.geometry import corner_k, intrinsics_matrix, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
@@ -36,10 +37,7 @@ from datakit.sources._benchmarks import (
     bench_meta,
     check_k,
     check_same_hw,
-    corner_k,
-    k_from_values,
     parse_floats,
-    points_from_depth,
     range_mask,
     rel,
 )
@@ -96,7 +94,7 @@ def read_intrinsics_txt(path: str) -> np.ndarray:
     if len(v) == 9:
         return check_k(p, np.array(v, dtype=np.float64).reshape(3, 3))
     if len(v) == 4:
-        return check_k(p, k_from_values(*v))
+        return check_k(p, intrinsics_matrix(*v))
     raise ValueError(f"{path}: expected a 3x3 matrix or fx fy cx cy, got {len(v)} numbers")
 
 
@@ -171,7 +169,7 @@ class HammerSource(Source):
         if o.intrinsics:
             if len(o.intrinsics) != 4:
                 raise ValueError(f"option intrinsics must be fx, fy, cx, cy; got {o.intrinsics}")
-            k_file = k_from_values(*o.intrinsics)
+            k_file = intrinsics_matrix(*o.intrinsics)
         else:
             k_file = read_intrinsics_txt(str(self.path(ref.file("intrinsics"))))
         hw = check_same_hw(ref.id, rgb=image, depth=raw)

@@ -28,6 +28,7 @@ from typing import Literal
 import numpy as np
 
 from datakit.codecs import read_png_rgb, read_png_u8, read_png_u16
+from datakit.geometry import corner_k, intrinsics_matrix, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
@@ -35,10 +36,7 @@ from datakit.sources._benchmarks import (
     bench_meta,
     check_k,
     check_same_hw,
-    corner_k,
-    k_from_values,
     parse_floats,
-    points_from_depth,
     range_mask,
     resolve_split,
 )
@@ -75,7 +73,7 @@ def read_calib(path: str) -> np.ndarray:
         raise FileNotFoundError(f"{path}: calibration file not found") from None
     v = parse_floats(p, text)
     if len(v) == 4:
-        return check_k(p, k_from_values(*v))
+        return check_k(p, intrinsics_matrix(*v))
     if len(v) == 9:
         return check_k(p, np.array(v, dtype=np.float64).reshape(3, 3))
     raise ValueError(f"{path}: expected fx, fy, cx, cy or a 3x3 matrix, got {len(v)} numbers")

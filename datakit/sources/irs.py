@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from datakit.codecs import exr_channels, read_exr_channel, read_png_rgb
-from datakit.geometry import PixelConvention, backproject, intrinsics_matrix, to_corner_intrinsics
+from datakit.geometry import PixelConvention, intrinsics_matrix, points_from_depth, to_corner_intrinsics
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import FINITE, POSITIVE, POSITIVE_OR_INF, Discovery, Excluded, SampleRef, Source
@@ -183,7 +183,7 @@ class IRSSource(Source):
         k = to_corner_intrinsics(
             intrinsics_matrix(opts.focal_px, opts.focal_px, cx, cy), opts.pixel_convention
         )
-        points = backproject(np.where(valid, z, 0.0), k, "z", "corner")
+        points = points_from_depth(z, valid, k, "z")
         return Sample(
             image=image,
             points=points,

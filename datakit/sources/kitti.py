@@ -39,7 +39,7 @@ from typing import Literal
 import numpy as np
 
 from datakit.codecs import read_png_rgb, read_png_u16
-from datakit.geometry import crop_intrinsics
+from datakit.geometry import corner_k, crop_intrinsics, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
@@ -47,8 +47,6 @@ from datakit.sources._benchmarks import (
     bench_meta,
     check_k,
     check_same_hw,
-    corner_k,
-    points_from_depth,
     range_mask,
     read_split,
     resolve_split,

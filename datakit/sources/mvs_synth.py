@@ -57,7 +57,7 @@ import numpy as np
 
 from datakit.arrayspec import ArraySpec
 from datakit.codecs import exr_channels, read_exr_channel, read_json, read_png_rgb
-from datakit.geometry import PixelConvention, backproject, intrinsics_matrix, to_corner_intrinsics
+from datakit.geometry import PixelConvention, intrinsics_matrix, points_from_depth, to_corner_intrinsics
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Discovery, SampleRef, Source
@@ -241,7 +241,7 @@ also: <src> = one GTAV_<res> folder, or a flat folder of <seq>/ (map-anything)""
         valid = np.isfinite(raw) & (depth > 0)
         if opts.max_depth is not None:
             valid &= depth <= opts.max_depth
-        points = backproject(np.where(valid, depth, 0.0), k, "z", "corner")
+        points = points_from_depth(depth, valid, k, "z")
         return Sample(
             image=image,
             points=points,

@@ -50,6 +50,7 @@ import numpy as np
 
 from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_mat, read_png_rgb, read_png_u16, require_file
+from datakit.geometry import corner_k, intrinsics_matrix, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
@@ -57,9 +58,6 @@ from datakit.sources._benchmarks import (
     bench_meta,
     box_mask,
     check_same_hw,
-    corner_k,
-    k_from_values,
-    points_from_depth,
     range_mask,
     read_split,
     rel,
@@ -320,7 +318,7 @@ or the BTS / Metric3D extraction (under <src>, <src>/official_splits/test or <sr
         valid = range_mask(depth, o.min_depth, o.max_depth)
         if o.eigen_crop:
             valid &= box_mask(hw, tuple(o.eigen_crop), "eigen_crop", ref.id)
-        k = corner_k(k_from_values(o.fx, o.fy, o.cx, o.cy), o.pixel_convention)
+        k = corner_k(intrinsics_matrix(o.fx, o.fy, o.cx, o.cy), o.pixel_convention)
         points = points_from_depth(depth, valid, k, o.depth_kind)
         meta = self.meta(
             ref,

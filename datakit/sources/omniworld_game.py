@@ -32,15 +32,13 @@ from typing import Any
 import numpy as np
 
 from datakit.codecs import read_json, read_png_rgb, read_png_u16
-from datakit.geometry import PixelConvention
+from datakit.geometry import PixelConvention, corner_k, intrinsics_matrix, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import (
     check_hw,
-    corner_k,
     list_files,
     natural_key,
-    points_from_depth,
     rel,
     walk_dirs,
 )
@@ -173,7 +171,10 @@ class OmniWorldGameSource(Source):
         cam = _split_camera(str(cam_path))
         i = int(ref.get("index"))
         f = _pick(cam_path, cam, "focals", i)
-        k = corner_k(f, f, _pick(cam_path, cam, "cx", i), _pick(cam_path, cam, "cy", i), o.pixel_convention)
+        cx, cy = _pick(cam_path, cam, "cx", i), _pick(cam_path, cam, "cy", i)
+        k = corner_k(intrinsics_matrix(f, f, cx, cy), o.pixel_convention).astype(
+            np.float32
+        )  # the stored K; the points come from it
 
         sky = raw > o.sky_raw_above
         valid = (raw.astype(np.float64) / 65535.0 >= o.min_norm) & ~sky

@@ -39,10 +39,16 @@ import numpy as np
 
 from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_exr_channel, read_json, read_png_rgb, read_png_u8
-from datakit.geometry import PixelConvention, intrinsics_matrix, resize_intrinsics, to_corner_intrinsics
+from datakit.geometry import (
+    PixelConvention,
+    intrinsics_matrix,
+    points_from_depth,
+    resize_intrinsics,
+    to_corner_intrinsics,
+)
 from datakit.schema import Sample
 from datakit.sources import register
-from datakit.sources._common_ii import check_hw, list_files, natural_key, points_from_depth, rel
+from datakit.sources._common_ii import check_hw, list_files, natural_key, rel
 from datakit.sources.base import NON_NEGATIVE, POSITIVE_OR_INF, Discovery, SampleRef, Source
 
 DEPTH_SPEC = ArraySpec(

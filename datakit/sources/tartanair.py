@@ -46,17 +46,15 @@ import numpy as np
 
 from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_npy, read_png_rgb
-from datakit.geometry import PixelConvention
+from datakit.geometry import PixelConvention, corner_k, intrinsics_matrix, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import (
     check_hw,
-    corner_k,
     group_by,
     list_files,
     natural_key,
     pick_modality_dir,
-    points_from_depth,
     rel,
     walk_dirs,
 )
@@ -185,7 +183,9 @@ class TartanAirSource(Source):
             depth = depth[..., 0]
         depth = depth.astype(np.float32).astype(np.float64)
         check_hw(ref, self.root, rgb=image, depth=depth)
-        k = corner_k(o.fx, o.fy, o.cx, o.cy, o.pixel_convention)
+        k = corner_k(intrinsics_matrix(o.fx, o.fy, o.cx, o.cy), o.pixel_convention).astype(
+            np.float32
+        )  # the stored K; the points come from it
 
         with np.errstate(invalid="ignore"):
             sky = np.zeros(depth.shape, bool)

@@ -47,17 +47,15 @@ import numpy as np
 
 from datakit.arrayspec import ArraySpec
 from datakit.codecs import read_json, read_png_float32_rgba, read_png_rgb, read_png_u8
-from datakit.geometry import PixelConvention
+from datakit.geometry import PixelConvention, corner_k, intrinsics_matrix, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import (
     check_hw,
-    corner_k,
     group_by,
     list_files,
     natural_key,
     pick_modality_dir,
-    points_from_depth,
     rel,
     walk_dirs,
 )
@@ -232,7 +230,9 @@ cam in {lcam,rcam}_{front,left,right,back,top,bottom}"""
         depth_path = self.path(ref.file("depth"))
         depth = read_png_float32_rgba(depth_path, channel_order=o.depth_channel_order)
         depth = DEPTH_SPEC.check(depth_path, depth).astype(np.float64)
-        k = corner_k(o.fx, o.fy, o.cx, o.cy, o.pixel_convention)
+        k = corner_k(intrinsics_matrix(o.fx, o.fy, o.cx, o.cy), o.pixel_convention).astype(
+            np.float32
+        )  # the stored K; the points come from it
 
         with np.errstate(invalid="ignore"):
             far = np.zeros(depth.shape, bool)

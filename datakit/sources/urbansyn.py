@@ -32,10 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from datakit.codecs import exr_channels, read_exr_channel, read_json, read_png_rgb, read_png_u8
-from datakit.geometry import DepthKind, PixelConvention
+from datakit.geometry import DepthKind, PixelConvention, corner_k, intrinsics_matrix, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
-from datakit.sources._common_ii import check_hw, corner_k, list_files, natural_key, points_from_depth, rel
+from datakit.sources._common_ii import check_hw, list_files, natural_key, rel
 from datakit.sources.base import NON_NEGATIVE, POSITIVE, POSITIVE_OR_INF, Discovery, SampleRef, Source
 
 CAMERA_FILE = "camera_metadata.json"
@@ -151,7 +151,9 @@ class UrbanSynSource(Source):
             ss = ss[..., 0]
         h, w = check_hw(ref, self.root, rgb=image, depth=value, ss=ss)
         focal, sw, sh = self._camera(ref)
-        k = corner_k(focal / sw * w, focal / sh * h, w / 2.0, h / 2.0, o.pixel_convention)
+        k = corner_k(
+            intrinsics_matrix(focal / sw * w, focal / sh * h, w / 2.0, h / 2.0), o.pixel_convention
+        ).astype(np.float32)  # the stored K; the points come from it
 
         depth = value.astype(np.float64) * o.depth_scale
         sky = ss == o.sky_train_id

@@ -34,10 +34,10 @@ from pathlib import Path
 import numpy as np
 
 from datakit.codecs import read_image_rgb, read_png_labels_rgb, read_png_u16
-from datakit.geometry import PixelConvention
+from datakit.geometry import PixelConvention, corner_k, intrinsics_matrix, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
-from datakit.sources._common_ii import check_hw, corner_k, list_files, natural_key, points_from_depth, rel
+from datakit.sources._common_ii import check_hw, list_files, natural_key, rel
 from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
 
 TOP = "vkitti_2.0.3_"
@@ -195,7 +195,9 @@ either per-modality tar folders or one merged tree (both accepted, per modality)
         key = (int(ref.frame), int(ref.get("camera_index", 0)))
         if key not in rows:
             raise ValueError(f"{intr_path}: no row for frame {key[0]} camera {key[1]} (sample {ref.id})")
-        k = corner_k(*rows[key], o.pixel_convention)
+        k = corner_k(intrinsics_matrix(*rows[key]), o.pixel_convention).astype(
+            np.float32
+        )  # the stored K; the points come from it
 
         sentinel = raw == o.far_value
         counters: dict[str, int] = {}
