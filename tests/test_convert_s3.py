@@ -61,10 +61,25 @@ def _convert_args(raw: Path, out: str) -> list[str]:
     ]
 
 
-def _objects(url: str) -> dict[str, bytes]:
-    """Every object of a conversion but its run records (provenance has times; the lock is gone)."""
+_RUN_RECORD = ("node", "pid", "started", "seconds")  # where and when a part ran: differs between runs
+
+
+def _objects(url: str) -> dict[str, object]:
+    """Every object of a conversion but its run records (provenance has times; the lock is gone); a commit
+    object's content without where and when it ran."""
     store = open_store(url)
-    return {k: store.read_bytes(k) for k in store.list() if k not in (mf.PROVENANCE_FILE, ".writer.lock")}
+    out: dict[str, object] = {}
+    for k in store.list():
+        if k in (mf.PROVENANCE_FILE, ".writer.lock"):
+            continue
+        data = store.read_bytes(k)
+        if k.startswith("parts/"):
+            part = json.loads(data)
+            assert part["rows"] or part["failures"]
+            out[k] = {f: v for f, v in part.items() if f not in _RUN_RECORD}
+        else:
+            out[k] = data
+    return out
 
 
 def test_convert_to_s3_verify_inspect_mix_stream(raw: Path, s3_env, tmp_path: Path, capsys) -> None:
