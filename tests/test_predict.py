@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from plyfile import PlyData
 
 from pipelines.real_data import missing_reason, real_data_path
 from pointdit import predict as pr
@@ -198,9 +199,38 @@ def test_ply_header_is_standard(tmp_path):
         ["uchar", "blue"],
     ]
     assert len(data) - data.index(b"end_header\n") - 11 == 2 * 15
-    o3d = pytest.importorskip("open3d")
-    cloud = o3d.io.read_point_cloud(str(tmp_path / "a.ply"))
-    np.testing.assert_allclose(np.asarray(cloud.points), pts)
+    vertex = PlyData.read(str(tmp_path / "a.ply"))["vertex"]  # the field's reader (plyfile, a dev dependency)
+    np.testing.assert_array_equal(np.stack([vertex["x"], vertex["y"], vertex["z"]], -1), pts)
+    np.testing.assert_array_equal(vertex["red"], [1, 250])
+
+
+def test_predict_ply_read_by_plyfile(tmp_path, ckpt, monkeypatch):
+    """`pointdit predict`'s PLY as plyfile reads it: one vertex per kept pixel, float32 xyz equal to the
+    predicted camera-frame points (the npz) in raster order, uchar colours equal to the input's pixels."""
+    from pointdit.cli import main
+
+    h, w = 21, 34
+    image = _image(h, w, 3)
+    path = _write(tmp_path / "in" / "room.png", image)
+
+    def fake(model, x, **kw):  # a pinhole prediction with a far band (dropped as sky) and a NaN (dropped)
+        cam = _pinhole(32, 32, 28.0) - np.array([0.0, 0.0, 2.0])
+        cam[:9] *= 4.0
+        cam[15, 7] = np.nan
+        return torch.from_numpy(cam).permute(2, 0, 1)[None].float()
+
+    monkeypatch.setattr(pr, "sample", fake)
+    out = tmp_path / "out"
+    assert main(["predict", str(path), "--checkpoint", str(ckpt), "--out", str(out), "--device", "cpu"]) == 0
+    data = np.load(out / "room.npz")
+    mask, cam = data["mask"], data["camera_points"]
+    assert 0 < mask.sum() < h * w
+    ply = PlyData.read(str(out / "room.ply"))
+    assert [e.name for e in ply.elements] == ["vertex"] and ply["vertex"].count == int(mask.sum())
+    vertex = ply["vertex"].data
+    assert [vertex.dtype[k] for k in ("x", "red")] == [np.dtype("<f4"), np.dtype("u1")]
+    np.testing.assert_array_equal(np.stack([vertex["x"], vertex["y"], vertex["z"]], -1), cam[mask])
+    np.testing.assert_array_equal(np.stack([vertex["red"], vertex["green"], vertex["blue"]], -1), image[mask])
 
 
 def test_real_model_on_a_folder_with_clashing_names(tmp_path, ckpt):
