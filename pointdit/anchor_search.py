@@ -64,7 +64,7 @@ _OFFSETS = np.concatenate([-_OFFSETS[1:], _OFFSETS])
 def argsort(x: torch.Tensor) -> torch.Tensor:
     """Argsort along the last axis; numpy's SIMD sort on CPU (zero-copy), torch's on other devices."""
     if NUMPY_SORT_ON_CPU and x.device.type == "cpu":
-        return torch.from_numpy(np.argsort(x.numpy(), axis=-1))
+        return torch.from_numpy(np.argsort(x.detach().numpy(), axis=-1))
     return torch.argsort(x, dim=-1)
 
 
