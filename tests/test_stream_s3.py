@@ -130,3 +130,39 @@ def test_missing_shard_object_is_named_by_verify_and_skipped_by_the_stream(uploa
     }
     assert len(lost) == 5 and not lost & {i for b in batches for i in b["id"]}
     assert "no such object" in caplog.text
+
+
+def test_one_sample_is_three_ranged_gets_once_a_shard_is_open(uploaded, s3_env, monkeypatch) -> None:
+    """No per-sample metadata round trips: zarr.json and the shard indexes are read once per group, then a
+    sample is its three chunks' ranged GETs (issued together when the reader batches them)."""
+    from datakit.s3store import S3Store
+    from datakit.shards import ShardReader
+
+    calls: list[str] = []
+    for name in ("read_bytes", "read_range", "read_ranges", "read_suffix", "size", "exists", "list"):
+        real = getattr(S3Store, name)
+
+        def spy(self, *a, _real=real, _name=name, **kw):
+            calls.extend(["read_range"] * len(a[0]) if _name == "read_ranges" else [_name])
+            return _real(self, *a, **kw)
+
+        monkeypatch.setattr(S3Store, name, spy)
+    reader = ShardReader(uploaded["url"] + "/alpha")
+    reader.read("shards/shard_00000.zarr", "r24x40", 0)
+    assert calls.count("read_suffix") == 3  # one index per array, on opening
+    for k in (1, 2, 3):
+        calls.clear()
+        reader.read("shards/shard_00000.zarr", "r24x40", k)
+        assert calls == ["read_range"] * 3, calls
+
+
+def test_cli_with_bad_credentials_is_one_line_naming_the_bucket(
+    uploaded, s3_env, monkeypatch, capsys
+) -> None:
+    from datakit.cli import main
+
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "not-the-secret")
+    assert main(["inspect", uploaded["url"] + "/alpha"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("datakit inspect: error: access denied to bucket") and s3_env.bucket in err
+    assert len(err.splitlines()) == 1
