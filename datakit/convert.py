@@ -298,7 +298,8 @@ def convert(cfg: ConvertConfig) -> ConversionReport:
             return _convert_locked(cfg, source, out, t0)
         except OSError as exc:
             if exc.errno == errno.ENOSPC and not isinstance(exc, DiskFull):
-                raise DiskFull(f"no space left on device while writing the manifest under {out}") from exc
+                what = Path(exc.filename).name if exc.filename else "the manifest"
+                raise DiskFull(f"no space left on device while writing {what} under {out}") from exc
             raise
 
 

@@ -149,6 +149,28 @@ def test_object_store_lock_names_holder_breaks_only_dead_local_holders(tmp_path:
     assert store.exists(LOCK_NAME)
 
 
+def test_lock_on_a_real_s3_server(s3_env) -> None:
+    """The same lock through S3's conditional put (moto's server on 127.0.0.1): exclusive, names the
+    holder, deleted on release; `datakit unlock` removes one a dead run left behind."""
+    import uuid
+
+    from datakit.storage import open_store
+
+    url = f"s3://{s3_env.bucket}/lock-{uuid.uuid4().hex[:8]}"
+    with writer_lock(url):
+        with pytest.raises(
+            OutputLocked, match=rf"{url} is being written by another conversion: pid {os.getpid()} "
+        ):
+            with writer_lock(url):
+                pass
+    store = open_store(url)
+    assert not store.exists(LOCK_NAME)
+    foreign = {"pid": 1, "host": "another-host.example", "started": "then", "command": "datakit convert ..."}
+    store.write_bytes(LOCK_NAME, json.dumps(foreign).encode())
+    assert datakit_main(["unlock", url]) == 0
+    assert not store.exists(LOCK_NAME)
+
+
 def test_local_lock_is_exclusive_and_unlock_reports(tmp_path: Path) -> None:
     with writer_lock(tmp_path / "o"):
         with pytest.raises(OutputLocked, match=f"pid {os.getpid()} "):
