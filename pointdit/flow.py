@@ -77,9 +77,9 @@ def sample_t(
     if cfg.deterministic:
         return torch.zeros(batch, device=device)
     g_dev = _device_of(generator, device)
-    t = torch.sigmoid(torch.randn(batch, generator=generator, device=g_dev) * cfg.p_std + cfg.p_mean)
-    zero = torch.rand(batch, generator=generator, device=g_dev) < cfg.p_zero
-    return torch.where(zero, torch.zeros_like(t), t).to(device)
+    t = torch.sigmoid(torch.randn(batch, generator=generator, device=g_dev) * cfg.p_std + cfg.p_mean)  # (B,)
+    zero = torch.rand(batch, generator=generator, device=g_dev) < cfg.p_zero  # (B,) bool
+    return torch.where(zero, torch.zeros_like(t), t).to(device)  # (B,)
 
 
 def sample_noise(
@@ -97,11 +97,11 @@ def predict(
     model: nn.Module, z: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, cfg: FlowConfig
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The network's (x_hat, v_hat) at (z, t) in float32, whichever of them it parameterises."""
-    out = model(z, t, cond=cond).float()
-    tt = t.float().view(-1, 1, 1, 1)
+    out = model(z, t, cond=cond).float()  # (B, 3, H, W): x_hat or v_hat
+    tt = t.float().view(-1, 1, 1, 1)  # (B, 1, 1, 1)
     if cfg.prediction == "x":
-        return out, (out - z) / (1 - tt).clamp_min(cfg.t_eps)
-    return z + (1 - tt) * out, out
+        return out, (out - z) / (1 - tt).clamp_min(cfg.t_eps)  # (B, 3, H, W) each
+    return z + (1 - tt) * out, out  # (B, 3, H, W) each
 
 
 def training_loss(
@@ -130,25 +130,27 @@ def training_loss(
             "training_loss: flow.rel_origin='camera' needs camera= the camera centre in the normalised frame "
             "(camera_in_normalized_frame(centroid, scale)); or set flow.rel_origin='centroid'"
         )
-    x = target_norm.float()
-    w = weights.float()
+    x = target_norm.float()  # (B, 3, S, S)
+    w = weights.float()  # (B, S, S)
     b = x.shape[0]
+    # t (B,), eps (B, 3, S, S)
     t = sample_t(b, cfg, generator, x.device) if t is None else t.to(x.device, torch.float32).reshape(b)
     eps = sample_noise(tuple(x.shape), cfg, generator, x.device) if eps is None else eps.to(x.device).float()
-    tt = t.view(-1, 1, 1, 1)
-    z = tt * x + (1 - tt) * eps
-    cond = model.encode_image(image)
-    x_hat, v_hat = predict(model, z, t, cond, cfg)
+    tt = t.view(-1, 1, 1, 1)  # (B, 1, 1, 1)
+    z = tt * x + (1 - tt) * eps  # (B, 3, S, S), eq. 1
+    cond = model.encode_image(image)  # (B, N, C), N = S * S / patch_size ** 2
+    x_hat, v_hat = predict(model, z, t, cond, cfg)  # (B, 3, S, S) each
 
     if cfg.loss_space == "v":
-        v = (x - z) / (1 - tt).clamp_min(cfg.t_eps)
-        fm = ((v_hat - v) ** 2).sum(1)
+        v = (x - z) / (1 - tt).clamp_min(cfg.t_eps)  # (B, 3, S, S)
+        fm = ((v_hat - v) ** 2).sum(1)  # (B, S, S)
     else:
-        fm = ((x_hat - x) ** 2).sum(1)
-    fm = (w * fm).mean((1, 2)).mean()
+        fm = ((x_hat - x) ** 2).sum(1)  # (B, S, S)
+    fm = (w * fm).mean((1, 2)).mean()  # scalar, eq. 6
+    # (B, 3, S, S): each target point seen from rel_origin
     ref = x - camera.to(x.device).float().view(-1, 3, 1, 1) if cfg.rel_origin == "camera" else x
-    rel = (x_hat - x).abs().sum(1) / (ref.norm(dim=1) + cfg.rel_xi)
-    rel = (w * rel).mean((1, 2)).mean()
+    rel = (x_hat - x).abs().sum(1) / (ref.norm(dim=1) + cfg.rel_xi)  # (B, S, S)
+    rel = (w * rel).mean((1, 2)).mean()  # scalar, eq. 8
     loss = fm + cfg.rel_weight * rel if cfg.rel_weight else fm
     return loss, {"loss": loss.detach(), "fm": fm.detach(), "rel": rel.detach()}
 
@@ -182,21 +184,21 @@ def sample(
     was_training = model.training
     model.eval()
     try:
-        cond = model.encode_image(image)
+        cond = model.encode_image(image)  # (B, N, C), once for every step
         if z0 is not None:
-            z = z0.to(image.device, torch.float32)
+            z = z0.to(image.device, torch.float32)  # (B, 3, H, W)
         elif init == "zeros":
-            z = torch.zeros(b, 3, h, w, device=image.device)
+            z = torch.zeros(b, 3, h, w, device=image.device)  # (B, 3, H, W)
         else:
             g_dev = _device_of(generator, image.device)
             z = cfg.noise_scale * torch.randn(b, 3, h, w, generator=generator, device=g_dev).to(image.device)
-        ts = torch.linspace(0.0, 1.0, steps + 1, dtype=torch.float64).tolist()
+        ts = torch.linspace(0.0, 1.0, steps + 1, dtype=torch.float64).tolist()  # steps + 1 python floats
         for i in range(steps):
-            t = torch.full((b,), ts[i], device=image.device)
-            x_hat, v_hat = predict(model, z, t, cond, cfg)
+            t = torch.full((b,), ts[i], device=image.device)  # (B,)
+            x_hat, v_hat = predict(model, z, t, cond, cfg)  # (B, 3, H, W) each
             if i == steps - 1 and (cfg.prediction == "v" or 1.0 - ts[i] >= cfg.t_eps):
-                return x_hat
-            z = z + (ts[i + 1] - ts[i]) * v_hat
-        return z
+                return x_hat  # (B, 3, H, W)
+            z = z + (ts[i + 1] - ts[i]) * v_hat  # (B, 3, H, W), one Euler step
+        return z  # (B, 3, H, W)
     finally:
         model.train(was_training)
