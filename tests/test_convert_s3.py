@@ -61,7 +61,7 @@ def _convert_args(raw: Path, out: str) -> list[str]:
     ]
 
 
-_RUN_RECORD = ("node", "pid", "started", "seconds")  # where and when a part ran: differs between runs
+_PART_CONTENT = ("shard", "rows", "failures", "counters")  # the rest records where and when a part ran
 
 
 def _objects(url: str) -> dict[str, object]:
@@ -76,7 +76,7 @@ def _objects(url: str) -> dict[str, object]:
         if k.startswith("parts/"):
             part = json.loads(data)
             assert part["rows"] or part["failures"]
-            out[k] = {f: v for f, v in part.items() if f not in _RUN_RECORD}
+            out[k] = {f: part[f] for f in _PART_CONTENT}
         else:
             out[k] = data
     return out
@@ -155,7 +155,7 @@ def test_killed_conversion_to_s3_resumes_to_a_clean_result(raw: Path, s3_env, ca
     store = open_store(url)
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     proc = subprocess.Popen(
-        [sys.executable, "-c", _SLOW_CONVERT, "0.4", *_convert_args(raw, url)],
+        [sys.executable, "-c", _SLOW_CONVERT, "0.25", *_convert_args(raw, url)],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
