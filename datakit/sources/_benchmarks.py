@@ -8,6 +8,7 @@ needs in ``meta`` (which benchmarks get boundary-F1, which range was applied).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from importlib import resources
@@ -15,6 +16,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+
+from datakit.geometry import intrinsics_matrix
 
 # Where pixel (row r, col c) has its centre, as a calibration file means it:
 #   "corner":     (c + 0.5, r + 0.5)  COLMAP (ETH3D), renderers, K with cx = W/2 for a centred camera
@@ -88,6 +91,22 @@ def parse_floats(path: Path, text: str) -> list[float]:
         return [float(t) for t in cleaned.split()]
     except ValueError:
         raise ValueError(f"{path}: calibration file is not numeric: {text[:80]!r}") from None
+
+
+@functools.lru_cache(maxsize=256)
+def read_k_text(path: str) -> np.ndarray:
+    """A pinhole K from a small calibration text: fx fy cx cy (4 numbers) or the 3x3 matrix (9), checked."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: calibration file not found") from None
+    v = parse_floats(p, text)
+    if len(v) == 4:
+        return check_k(p, intrinsics_matrix(*v))
+    if len(v) == 9:
+        return check_k(p, np.array(v, dtype=np.float64).reshape(3, 3))
+    raise ValueError(f"{path}: expected fx fy cx cy or a 3x3 matrix (9 numbers), got {len(v)} numbers")
 
 
 def check_k(path: Path | str, k: np.ndarray) -> np.ndarray:

@@ -19,7 +19,6 @@ HAMMER is one of the three benchmarks with boundary F1 (dense rendered GT): ``me
 
 from __future__ import annotations
 
-import functools
 import math
 import re
 from dataclasses import dataclass
@@ -35,10 +34,9 @@ from datakit.sources import register
 from datakit.sources._benchmarks import (
     BenchPixelConvention,
     bench_meta,
-    check_k,
     check_same_hw,
-    parse_floats,
     range_mask,
+    read_k_text,
     rel,
 )
 from datakit.sources.base import (
@@ -80,22 +78,6 @@ class HammerOptions:
         "intrinsics": Check(gt=0, lengths=(0, 4)),
         "search_depth": NON_NEGATIVE,
     }
-
-
-@functools.lru_cache(maxsize=128)
-def read_intrinsics_txt(path: str) -> np.ndarray:
-    """3x3 K (9 numbers) or fx fy cx cy (4 numbers)."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: intrinsics file not found") from None
-    v = parse_floats(p, text)
-    if len(v) == 9:
-        return check_k(p, np.array(v, dtype=np.float64).reshape(3, 3))
-    if len(v) == 4:
-        return check_k(p, intrinsics_matrix(*v))
-    raise ValueError(f"{path}: expected a 3x3 matrix or fx fy cx cy, got {len(v)} numbers")
 
 
 @register
@@ -171,7 +153,7 @@ class HammerSource(Source):
                 raise ValueError(f"option intrinsics must be fx, fy, cx, cy; got {o.intrinsics}")
             k_file = intrinsics_matrix(*o.intrinsics)
         else:
-            k_file = read_intrinsics_txt(str(self.path(ref.file("intrinsics"))))
+            k_file = read_k_text(str(self.path(ref.file("intrinsics"))))
         hw = check_same_hw(ref.id, rgb=image, depth=raw)
         k = corner_k(k_file, o.pixel_convention)
         depth = raw.astype(np.float64) * o.depth_scale

@@ -20,7 +20,6 @@ Sky: none (indoor). iBims-1 is one of the three boundary-F1 benchmarks: ``meta["
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -28,16 +27,15 @@ from typing import Literal
 import numpy as np
 
 from datakit.codecs import read_png_rgb, read_png_u8, read_png_u16
-from datakit.geometry import corner_k, intrinsics_matrix, points_from_depth
+from datakit.geometry import corner_k, points_from_depth
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
     BenchPixelConvention,
     bench_meta,
-    check_k,
     check_same_hw,
-    parse_floats,
     range_mask,
+    read_k_text,
     resolve_split,
 )
 from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Check, Discovery, SampleRef, Source
@@ -62,21 +60,6 @@ class Ibims1Options:
         "min_depth": Check(ge=0, below="max_depth"),
         "max_depth": POSITIVE_OR_INF,
     }
-
-
-@functools.lru_cache(maxsize=256)
-def read_calib(path: str) -> np.ndarray:
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: calibration file not found") from None
-    v = parse_floats(p, text)
-    if len(v) == 4:
-        return check_k(p, intrinsics_matrix(*v))
-    if len(v) == 9:
-        return check_k(p, np.array(v, dtype=np.float64).reshape(3, 3))
-    raise ValueError(f"{path}: expected fx, fy, cx, cy or a 3x3 matrix, got {len(v)} numbers")
 
 
 def _binary_mask(path: Path) -> np.ndarray:
@@ -157,7 +140,7 @@ imagelist.txt                               official list of names (root, ibims1
         valid_gt = _binary_mask(self.path(ref.file("mask_invalid")))
         opaque = _binary_mask(self.path(ref.file("mask_transp")))
         hw = check_same_hw(ref.id, rgb=image, depth=raw, mask_invalid=valid_gt, mask_transp=opaque)
-        k = corner_k(read_calib(str(self.path(ref.file("calib")))), o.pixel_convention)
+        k = corner_k(read_k_text(str(self.path(ref.file("calib")))), o.pixel_convention)
         depth = raw.astype(np.float64) * o.depth_scale
         valid = valid_gt & (raw > 0) & range_mask(depth, o.min_depth, o.max_depth)
         counters = {"ibims1_transparent_px": int(np.count_nonzero(valid & ~opaque))}
