@@ -172,9 +172,8 @@ class OmniWorldGameSource(Source):
         i = int(ref.get("index"))
         f = _pick(cam_path, cam, "focals", i)
         cx, cy = _pick(cam_path, cam, "cx", i), _pick(cam_path, cam, "cy", i)
-        k = corner_k(intrinsics_matrix(f, f, cx, cy), o.pixel_convention).astype(
-            np.float32
-        )  # the stored K; the points come from it
+        # the stored (float32) K; the points are back-projected through it
+        k = corner_k(intrinsics_matrix(f, f, cx, cy), o.pixel_convention).astype(np.float32)
 
         sky = raw > o.sky_raw_above
         valid = (raw.astype(np.float64) / 65535.0 >= o.min_norm) & ~sky

@@ -183,9 +183,8 @@ class TartanAirSource(Source):
             depth = depth[..., 0]
         depth = depth.astype(np.float32).astype(np.float64)
         check_hw(ref, self.root, rgb=image, depth=depth)
-        k = corner_k(intrinsics_matrix(o.fx, o.fy, o.cx, o.cy), o.pixel_convention).astype(
-            np.float32
-        )  # the stored K; the points come from it
+        # the stored (float32) K; the points are back-projected through it
+        k = corner_k(intrinsics_matrix(o.fx, o.fy, o.cx, o.cy), o.pixel_convention).astype(np.float32)
 
         with np.errstate(invalid="ignore"):
             sky = np.zeros(depth.shape, bool)

@@ -230,9 +230,8 @@ cam in {lcam,rcam}_{front,left,right,back,top,bottom}"""
         depth_path = self.path(ref.file("depth"))
         depth = read_png_float32_rgba(depth_path, channel_order=o.depth_channel_order)
         depth = DEPTH_SPEC.check(depth_path, depth).astype(np.float64)
-        k = corner_k(intrinsics_matrix(o.fx, o.fy, o.cx, o.cy), o.pixel_convention).astype(
-            np.float32
-        )  # the stored K; the points come from it
+        # the stored (float32) K; the points are back-projected through it
+        k = corner_k(intrinsics_matrix(o.fx, o.fy, o.cx, o.cy), o.pixel_convention).astype(np.float32)
 
         with np.errstate(invalid="ignore"):
             far = np.zeros(depth.shape, bool)

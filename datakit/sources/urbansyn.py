@@ -151,9 +151,10 @@ class UrbanSynSource(Source):
             ss = ss[..., 0]
         h, w = check_hw(ref, self.root, rgb=image, depth=value, ss=ss)
         focal, sw, sh = self._camera(ref)
+        # the stored (float32) K; the points are back-projected through it
         k = corner_k(
             intrinsics_matrix(focal / sw * w, focal / sh * h, w / 2.0, h / 2.0), o.pixel_convention
-        ).astype(np.float32)  # the stored K; the points come from it
+        ).astype(np.float32)
 
         depth = value.astype(np.float64) * o.depth_scale
         sky = ss == o.sky_train_id

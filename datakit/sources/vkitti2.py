@@ -195,9 +195,8 @@ either per-modality tar folders or one merged tree (both accepted, per modality)
         key = (int(ref.frame), int(ref.get("camera_index", 0)))
         if key not in rows:
             raise ValueError(f"{intr_path}: no row for frame {key[0]} camera {key[1]} (sample {ref.id})")
-        k = corner_k(intrinsics_matrix(*rows[key]), o.pixel_convention).astype(
-            np.float32
-        )  # the stored K; the points come from it
+        # the stored (float32) K; the points are back-projected through it
+        k = corner_k(intrinsics_matrix(*rows[key]), o.pixel_convention).astype(np.float32)
 
         sentinel = raw == o.far_value
         counters: dict[str, int] = {}
