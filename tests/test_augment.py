@@ -261,7 +261,7 @@ def test_fast_photometric_paths_equal_their_definitions() -> None:
         np.testing.assert_array_equal(adjust_brightness(img, f), cv2.LUT(img, bright))
         contrast = np.clip(np.rint(ramp * f + (1.0 - f) * gray_mean), 0, 255).astype(np.uint8)
         np.testing.assert_array_equal(adjust_contrast(img, f), cv2.LUT(img, contrast))
-    for shift in (-0.05, -0.013, 0.0, 0.02, 0.05, 0.5):
+    for shift in (-0.05, -0.0411, -0.013, 0.0, 0.02, 0.0489, 0.05, 0.5):  # 0.0489 turns: 12.52 steps -> 13
         hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV_FULL)
         hsv[..., 0] = (hsv[..., 0].astype(np.int64) + round(shift * 256)) % 256  # a turn is 256 hue steps
         np.testing.assert_array_equal(adjust_hue(img, shift), cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL))
