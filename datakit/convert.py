@@ -143,7 +143,7 @@ def _fingerprint(source: Source, plans: list[ShardPlan]) -> str:
 def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
     """Load, validate and write one shard; publish its part file; return rows, failures and counters."""
     out = out_location(out)  # a directory or an object-store URL (datakit.publish)
-    started = time.time()
+    started, cpu0 = time.time(), time.process_time()
     samples: list[Sample] = []
     failures: list[dict] = []
     counters: Counter = Counter()
@@ -167,6 +167,7 @@ def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
         part = {"shard": plan.name, "rows": rows, "failures": failures, "counters": dict(counters)}
         # where and when it ran (provenance: a cluster test checks every node took work; the bench's timeline)
         part.update(node=_node_id(), pid=os.getpid(), started=started, seconds=time.time() - started)
+        part["cpu_seconds"] = time.process_time() - cpu0
         _atomic_write_json(loc(out, PARTS_DIR, f"{plan.name}.json"), part)  # the shard's commit object
     except OSError as exc:  # a full disk stops the run with one line (a sample's own fault is recorded above)
         if exc.errno == errno.ENOSPC:

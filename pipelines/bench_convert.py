@@ -12,10 +12,12 @@ against the float32 points the converter produced (bound: 2^-11 of the norm for 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import statistics
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 
@@ -32,12 +34,12 @@ def _point_error(source, refs, out: Path) -> tuple[float, bool, bool]:
     """Max over samples of (|stored - converted| / |converted|) over valid points; masks and images exact?"""
     import numpy as np
 
-    from datakit.shards import read_manifest_sample
+    from datakit import read_sample
 
     worst, masks_exact, images_exact = 0.0, True, True
     for i, ref in enumerate(refs):
         want = source.load(ref).validate().cleaned()
-        got = read_manifest_sample(out / "manifest.parquet", i)
+        got = read_sample(out / "manifest.parquet", i)
         v = want.valid
         err = np.linalg.norm(got.points[v].astype(np.float64) - want.points[v], axis=-1)
         norm = np.linalg.norm(want.points[v].astype(np.float64), axis=-1)
@@ -111,6 +113,7 @@ def main(argv: list[str] | None = None) -> None:
         floor = len(refs) / (time.perf_counter() - t0)
 
         all_rates: dict[int, list[float]] = {1: [], 2: []}
+        splits: list[str] = []
         for rep, workers in enumerate([1, 2] * args.repeat):  # interleaved: drift hits both alike
             out = tmp / f"out_w{workers}" if rep < 2 else tmp / f"rep{rep}"
             init_local(num_cpus=workers)
@@ -130,6 +133,9 @@ def main(argv: list[str] | None = None) -> None:
                     )
                 )
                 all_rates[workers].append(report.converted / (time.perf_counter() - t0))
+                if workers == 2:  # shards per worker process: 3/3 scales, 4/2 caps the speed-up at 1.5x
+                    pids = [json.loads(p.read_text())["pid"] for p in (out / "parts").glob("*.json")]
+                    splits.append("/".join(str(c) for c in sorted(Counter(pids).values(), reverse=True)))
             finally:
                 shutdown_local()
         rates = {w: statistics.median(r) for w, r in all_rates.items()}
@@ -161,6 +167,7 @@ def main(argv: list[str] | None = None) -> None:
                 else ""
             )
         )
+        print(f"  shards per worker with 2 workers:           {', '.join(splits)}")
         print(f"  storage: points {args.points_dtype}, image {args.image_codec}")
         print(
             "  bytes per stored sample:  "
