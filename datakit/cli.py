@@ -94,7 +94,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def _cmd_preview(args: argparse.Namespace) -> int:
-    from datakit.inspect import preview_grid, save_png
+    from datakit.inspect import preview_grid
+    from datakit.pictures import save_png
 
     grid = preview_grid(args.out, n=args.n, tile_height=args.tile_height)
     path = save_png(args.png, grid)

@@ -16,6 +16,7 @@ import numpy as np
 
 from datakit import manifest as mf
 from datakit.mixture import resolve_root
+from datakit.pictures import depth_colormap, label_tile
 from datakit.publish import loc, out_location
 from datakit.schema import Sample
 from datakit.shards import ShardReader, sample_from_row
@@ -160,22 +161,6 @@ def verify(out: str | Path, progress: bool = True) -> VerifyResult:
 # --- pictures -------------------------------------------------------------------------------------------------
 
 
-def depth_colormap(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Turbo colour map of depth (near = red, far = blue, via inverse depth), black where masked out."""
-    import cv2
-
-    out = np.zeros((*depth.shape, 3), np.uint8)
-    if not mask.any():
-        return out
-    inv = np.zeros_like(depth, dtype=np.float64)
-    inv[mask] = 1.0 / np.maximum(depth[mask], 1e-6)
-    lo_v, hi_v = np.percentile(inv[mask], [1, 99])
-    norm = np.clip((inv - lo_v) / max(hi_v - lo_v, 1e-12), 0, 1)
-    colored = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
-    out[mask] = colored[mask]
-    return out
-
-
 def points_as_rgb(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Each coordinate stretched to 0..255 over the masked pixels (x -> R, y -> G, z -> B)."""
     out = np.zeros(points.shape, np.uint8)
@@ -196,20 +181,6 @@ def mask_picture(valid: np.ndarray, sky: np.ndarray) -> np.ndarray:
     return out
 
 
-def _label(tile: np.ndarray, text: str) -> np.ndarray:
-    import cv2
-
-    tile = tile.copy()
-    scale = max(0.3, tile.shape[0] / 400)
-    cv2.putText(
-        tile, text, (3, int(14 * scale) + 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 2, cv2.LINE_AA
-    )
-    cv2.putText(
-        tile, text, (3, int(14 * scale) + 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA
-    )
-    return tile
-
-
 def sample_panels(sample: Sample, tile_height: int = 160) -> np.ndarray:
     """One row: RGB | depth | points as RGB | mask, resized to ``tile_height``."""
     import cv2
@@ -224,7 +195,7 @@ def sample_panels(sample: Sample, tile_height: int = 160) -> np.ndarray:
     ]
     names = ["rgb", "depth", "points xyz", "valid/sky"]
     resized = [
-        _label(cv2.resize(t, (tw, tile_height), interpolation=cv2.INTER_NEAREST), n)
+        label_tile(cv2.resize(t, (tw, tile_height), interpolation=cv2.INTER_NEAREST), n)
         for t, n in zip(tiles, names)
     ]
     row = np.concatenate(resized, axis=1)
@@ -252,13 +223,3 @@ def preview_grid(manifest_path: str | Path, n: int = 8, seed: int = 0, tile_heig
     width = max(p.shape[1] for p in panels)
     padded = [np.pad(p, ((0, 4), (0, width - p.shape[1]), (0, 0))) for p in panels]
     return np.concatenate(padded, axis=0)
-
-
-def save_png(path: str | Path, rgb: np.ndarray) -> Path:
-    import cv2
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1])):
-        raise OSError(f"could not write {path}")
-    return path

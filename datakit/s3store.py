@@ -24,7 +24,7 @@ import os
 import threading
 from typing import Any
 
-from datakit.storage import StoreError, check_key
+from datakit.store_keys import StoreError, check_key
 
 _ENDPOINT_VARS = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL")
 _CONFIG_VARS = (

@@ -40,7 +40,6 @@ import shutil
 import threading
 import uuid
 from collections import OrderedDict
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -420,32 +419,3 @@ def sample_from_row(reader: ShardReader, row: dict) -> Sample:
 
 def _isnan(x) -> bool:
     return isinstance(x, float) and x != x
-
-
-def _manifest_rows(manifest_path: str | Path) -> tuple[str, list[dict]]:
-    from datakit.manifest import read_manifest
-
-    table = read_manifest(manifest_path)
-    p = str(manifest_path)
-    if is_url(p):
-        root = p.rsplit("/", 1)[0] if p.endswith(".parquet") else p.rstrip("/")
-    else:
-        root = str(Path(p).parent) if not Path(p).is_dir() else p
-    return root, table.to_pylist()
-
-
-def iter_manifest_samples(manifest_path: str | Path) -> Iterator[Sample]:
-    root, rows = _manifest_rows(manifest_path)
-    readers: dict[str, ShardReader] = {}
-    for row in rows:
-        r = row.get("root") or root
-        reader = readers.get(r) or readers.setdefault(r, ShardReader(r))
-        yield sample_from_row(reader, row)
-
-
-def read_manifest_sample(manifest_path: str | Path, row_index: int) -> Sample:
-    root, rows = _manifest_rows(manifest_path)
-    if not 0 <= row_index < len(rows):
-        raise IndexError(f"{manifest_path}: row {row_index} out of range (manifest has {len(rows)} rows)")
-    row = rows[row_index]
-    return sample_from_row(ShardReader(row.get("root") or root), row)

@@ -3,7 +3,7 @@
 Every datakit reader and writer that touches shards, manifests or mixtures goes through a ``Store`` so that
 the same code serves a laptop's disk and a cluster's object store. Paths inside a store are relative,
 ``/``-separated keys (``shards/shard_00003.zarr/r512x512/points/c/0/0/0/0``); a key that would leave the
-store's root (``..``, an absolute path, a backslash) is refused here, once, for every caller.
+store's root (``..``, an absolute path, a backslash) is refused once, for every caller (``datakit.store_keys``).
 
 The interface is deliberately the object store's, not the file system's: whole-object writes, ranged reads,
 listing by prefix, deletion. There is no rename: publishing is "write the objects, then a small commit
@@ -16,30 +16,23 @@ Object stores are configured by the standard environment alone (``AWS_ENDPOINT_U
 from __future__ import annotations
 
 import os
-import posixpath
 import uuid
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+from datakit.store_keys import StoreError, check_key, is_url
 
-class StoreError(OSError):
-    """A storage operation failed; the message names the store and the key."""
-
-
-def is_url(path: str | os.PathLike) -> bool:
-    return "://" in str(path)
-
-
-def check_key(key: str) -> str:
-    """Return ``key`` normalised, or raise if it would escape the store's root."""
-    if not isinstance(key, str) or not key:
-        raise ValueError(f"empty or non-string key {key!r}")
-    if "\\" in key or key.startswith("/") or "://" in key or (len(key) > 1 and key[1] == ":"):
-        raise ValueError(f"key {key!r} is not a relative path inside the store")
-    norm = posixpath.normpath(key)
-    if norm == ".." or norm.startswith("../") or norm == ".":
-        raise ValueError(f"key {key!r} escapes the store's root")
-    return norm
+__all__ = [
+    "LocalStore",
+    "Store",
+    "StoreError",
+    "check_key",
+    "is_url",
+    "join_location",
+    "open_store",
+    "publish_shard",
+    "split_location",
+]
 
 
 @runtime_checkable

@@ -1,4 +1,5 @@
-"""`pointdit bench`: forward+backward throughput, peak memory and achieved TFLOP/s of a configuration.
+"""`pointdit bench`: forward+backward throughput, peak memory and achieved TFLOP/s of a configuration; and
+``python -m pointdit.bench``: the parameter table of every configuration against the paper's counts.
 
 Achieved TFLOP/s uses the analytic count of ``pointdit.model.flops_breakdown(...)["train"]`` (real FLOPs =
 2 x MAC of matmuls and attention): 3 x trunk (forward + backward) + the frozen encoder's forward only.
@@ -11,9 +12,9 @@ from dataclasses import dataclass
 
 import torch
 
-from pointdit.configs import get_config
+from pointdit.configs import config_names, get_config
 from pointdit.flow import FlowConfig, training_loss
-from pointdit.model import build_model, flops_breakdown
+from pointdit.model import build_model, flops_breakdown, parameter_counts
 
 
 @dataclass
@@ -87,3 +88,27 @@ def run_bench(
     return BenchResult(
         config, res, batch, str(dev), batch / dt, dt * 1e3, peak, batch * per_sample / dt / 1e12
     )
+
+
+def parameter_table() -> str:
+    """Trainable / encoder / total parameters of every named configuration beside the paper's counts."""
+    rows = [
+        f"{'config':<6} {'trunk (trainable)':>18} {'encoder':>10} {'total':>10} {'paper':>8} {'gap':>7}",
+    ]
+    for name in config_names():
+        cfg = get_config(name)
+        counts = parameter_counts(build_model(cfg, device="meta"))
+        paper = f"{cfg.paper_params_m:,.0f}M" if cfg.paper_params_m else "-"
+        gap = f"{100 * (counts['total'] / 1e6 / cfg.paper_params_m - 1):+.2f}%" if cfg.paper_params_m else "-"
+        rows.append(
+            f"{name:<6} {counts['trainable'] / 1e6:>17.2f}M {counts['encoder'] / 1e6:>9.2f}M "
+            f"{counts['total'] / 1e6:>9.2f}M {paper:>8} {gap:>7}"
+        )
+    rows.append(
+        "(trunk = everything the optimiser and EMAs see; the tiny encoder is its trainable linear embed)"
+    )
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(parameter_table())

@@ -16,7 +16,7 @@ Every choice the paper leaves open is a field here, with the default we settled 
 * ``global_cond``: off; the optional image-global term for the 4*D^2 parameter residual.
 * ``proj_drop`` / ``attn_drop``: JiT's README values, 0.0 for B and L, 0.2 for H (middle half of the blocks).
 
-Run ``python -m pointdit.configs`` for the parameter table (built on the meta device, no weights needed).
+``python -m pointdit.bench`` prints the parameter table (built on the meta device, no weights needed).
 """
 
 from __future__ import annotations
@@ -161,28 +161,3 @@ def get_config(name: str, **overrides: Any) -> ModelConfig:
         kwargs.pop("dinov3_layers", None)  # a different encoder gets its own uniform layer rule
     kwargs.update(overrides)
     return ModelConfig(**kwargs)
-
-
-def _table() -> str:
-    from pointdit.model import build_model, parameter_counts
-
-    rows = [
-        f"{'config':<6} {'trunk (trainable)':>18} {'encoder':>10} {'total':>10} {'paper':>8} {'gap':>7}",
-    ]
-    for name in config_names():
-        cfg = get_config(name)
-        counts = parameter_counts(build_model(cfg, device="meta"))
-        paper = f"{cfg.paper_params_m:,.0f}M" if cfg.paper_params_m else "-"
-        gap = f"{100 * (counts['total'] / 1e6 / cfg.paper_params_m - 1):+.2f}%" if cfg.paper_params_m else "-"
-        rows.append(
-            f"{name:<6} {counts['trainable'] / 1e6:>17.2f}M {counts['encoder'] / 1e6:>9.2f}M "
-            f"{counts['total'] / 1e6:>9.2f}M {paper:>8} {gap:>7}"
-        )
-    rows.append(
-        "(trunk = everything the optimiser and EMAs see; the tiny encoder is its trainable linear embed)"
-    )
-    return "\n".join(rows)
-
-
-if __name__ == "__main__":
-    print(_table())

@@ -160,7 +160,7 @@ def resolve_benchmarks(mixture: str, root: str | None) -> list[Benchmark]:
     parquet (``datakit mix``), or a single converted dataset (its manifest or output directory)."""
     p = Path(mixture)
     if p.suffix in (".yaml", ".yml"):
-        from datakit.mixture import load_spec
+        from datakit import load_spec
 
         spec = load_spec(p)
         if root is None:
@@ -185,8 +185,7 @@ def resolve_benchmarks(mixture: str, root: str | None) -> list[Benchmark]:
         raise FileNotFoundError(f"no manifest at {manifest}")
     import pyarrow.parquet as pq
 
-    from datakit.manifest import manifest_metadata
-    from datakit.mixture import read_parquet_schema
+    from datakit import manifest_metadata, read_parquet_schema
 
     schema = read_parquet_schema(manifest)  # names and describes a file that is not parquet
     lacking = sorted({"id", "shard", "group", "index", "height", "width", "dataset"} - set(schema.names))
@@ -204,8 +203,7 @@ def iter_benchmark(
 ) -> Iterator[tuple[int, Any]]:
     """(row index in the manifest, Sample) for the benchmark's rows in manifest order (first ``limit``;
     only ``rows`` if given). Each shard store is opened once."""
-    from datakit.manifest import read_manifest
-    from datakit.shards import ShardReader, sample_from_row
+    from datakit import ShardReader, read_manifest, sample_from_row
 
     table = read_manifest(bench.manifest)
     base = str(Path(bench.manifest).parent)
@@ -225,7 +223,7 @@ def iter_benchmark(
 
 
 def benchmark_size(bench: Benchmark, limit: int | None = None) -> int:
-    from datakit.manifest import read_manifest
+    from datakit import read_manifest
 
     table = read_manifest(bench.manifest)
     n = table.num_rows
@@ -237,11 +235,10 @@ def benchmark_size(bench: Benchmark, limit: int | None = None) -> int:
 def eval_inputs(sample_obj, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(image uint8 SxSx3, points SxSx3 float32, valid SxS): the loader's evaluation transform (shorter side
     to S, centre crop, nearest neighbour for points and masks, no randomness)."""
-    from datakit.augment import AugmentConfig, augment
-    from datakit.shards import decode_mask, encode_mask
+    from datakit import AugmentConfig, augment_sample, decode_mask, encode_mask
 
     mask = encode_mask(sample_obj.valid, sample_obj.sky)
-    image, points, mask, _ = augment(
+    image, points, mask, _ = augment_sample(
         sample_obj.image, sample_obj.points, mask, resolution, AugmentConfig.none(), rng=None
     )
     valid, _sky = decode_mask(mask)
@@ -586,20 +583,6 @@ def _md_row(cells: list[str]) -> str:
 # --------------------------------------------------------------------------------------------------------------
 
 
-def _label_band(text: str, width: int) -> np.ndarray:
-    """A white strip with ``text``, its font growing with the picture (readable at 4 x 512 wide too)."""
-    import cv2
-
-    scale = max(0.35, width / 2500)
-    height = int(cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][1] * 1.8) + 2
-    band = np.full((height, width, 3), 255, np.uint8)
-    thick = max(1, round(scale))
-    cv2.putText(
-        band, text, (2, height - height // 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick, cv2.LINE_AA
-    )
-    return band
-
-
 def best_worst_picture(
     model,
     bench: Benchmark,
@@ -611,6 +594,7 @@ def best_worst_picture(
 ) -> np.ndarray | None:
     """Rows (best k by Rel^p first, then the worst k, worst first) of RGB | GT z | aligned predicted z | error
     under the first setting, each under a label with its rank, Rel^p and id. None if nothing was scored."""
+    from datakit import label_band
     from pointdit.alignment import align_points_affine
     from pointdit.visualize import prediction_grid
 
@@ -646,7 +630,7 @@ def best_worst_picture(
             torch.from_numpy(aligned).permute(2, 0, 1)[None],
             torch.from_numpy(valid)[None],
         )
-        tiles += [_label_band(f"{kind} {rank}: Rel^p {100 * rel:.2f}  {sid}", grid.shape[1]), grid]
+        tiles += [label_band(f"{kind} {rank}: Rel^p {100 * rel:.2f}  {sid}", grid.shape[1]), grid]
     return np.concatenate(tiles, axis=0)
 
 

@@ -276,9 +276,7 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def depth_with_colorbar(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Turbo-coloured depth (near red, far blue, dropped pixels black) with a labelled colour bar on the right."""
-    import cv2
-
-    from pointdit.visualize import colorize
+    from datakit import colorize, put_text, text_size
 
     h, w = depth.shape
     mask = mask & np.isfinite(depth)
@@ -288,24 +286,15 @@ def depth_with_colorbar(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
     pic = colorize(-depth, -hi, -lo, mask)  # near = high = red
     bar_w = max(8, w // 30)
     scale = max(0.3, h / 900)
-    label_w = int(cv2.getTextSize("0.000e+00", cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]) + 6
+    label_w = text_size("0.000e+00", scale, 1)[0] + 6
     canvas = np.full((h, w + 4 + bar_w + label_w, 3), 255, np.uint8)
     canvas[:, :w] = pic
     bar = np.linspace(-lo, -hi, h)[:, None].repeat(bar_w, 1)  # top: near
     canvas[:, w + 4 : w + 4 + bar_w] = colorize(bar, -hi, -lo)
-    text_h = int(cv2.getTextSize("0", cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][1])
+    text_h = text_size("0", scale, 1)[1]
     for frac in (0.0, 0.5, 1.0):
         y = int(np.clip(frac * (h - 1) + text_h / 2, text_h, h - 2))
-        cv2.putText(
-            canvas,
-            f"{lo + frac * (hi - lo):.3g}",
-            (w + 6 + bar_w, y),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            scale,
-            (0, 0, 0),
-            1,
-            cv2.LINE_AA,
-        )
+        put_text(canvas, f"{lo + frac * (hi - lo):.3g}", (w + 6 + bar_w, y), scale, thickness=1)
     return canvas
 
 

@@ -112,8 +112,7 @@ class TrainResult:
 
 
 def build_stream(cfg: TrainConfig, info: DistInfo, train: bool = True):
-    from datakit.augment import PRESETS, AugmentConfig
-    from datakit.stream import PointMapStream
+    from datakit import PRESETS, AugmentConfig, PointMapStream
 
     if cfg.data.global_batch % info.world_size:
         raise ValueError(

@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from datakit.augment import DEFAULT_TRAIN_PRESET, PRESETS
+from datakit import DEFAULT_TRAIN_PRESET, PRESETS
 from pointdit.fieldcheck import Rule, build, check_dataclass, checked
 from pointdit.flow import FlowConfig
 

@@ -1,5 +1,8 @@
 """Pictures of predictions beside ground truth: rows of RGB | GT depth | predicted depth | error.
 
+Colours and text come from ``datakit.pictures`` (one colour map and one text style for every picture; re-
+exported here as ``colorize`` / ``save_png`` for the model side's callers).
+
 Point maps live in the normalised frame (centroid 0, mean distance 1); the z channel is shown with the
 ground truth's 1-99 percentile range, shared by the prediction of the same row, so that a person can
 compare the two at a glance; the error tile is the per-pixel Euclidean error.
@@ -10,23 +13,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from datakit.inspect import save_png
+from datakit import colorize, put_text, save_png
 
 __all__ = ["colorize", "plot_curve", "prediction_grid", "render_point_cloud", "save_png"]
 
 
 def _np(x) -> np.ndarray:
     return x.detach().float().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-
-
-def colorize(values: np.ndarray, lo: float, hi: float, mask: np.ndarray | None = None) -> np.ndarray:
-    import cv2
-
-    norm = np.clip((values - lo) / max(hi - lo, 1e-9), 0, 1)
-    rgb = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
-    if mask is not None:
-        rgb[~mask] = 0
-    return rgb
 
 
 def prediction_grid(image, gt_points, pred_points, mask) -> np.ndarray:
@@ -76,17 +69,16 @@ def plot_curve(
     smooth = np.convolve(y, np.ones(k) / k, mode="valid")
     cv2.polylines(img, [to_px(x, y)], False, (170, 200, 240), 1, cv2.LINE_AA)
     cv2.polylines(img, [to_px(x[k - 1 :], smooth)], False, (200, 80, 20), 2, cv2.LINE_AA)
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.putText(img, title, (left, 20), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    put_text(img, title, (left, 20), 0.5)
     for frac in (0.0, 0.5, 1.0):
         yv = y0 + frac * (y1 - y0)
         label = f"{10**yv:.3g}" if log_y else f"{yv:.3g}"
         py = int(top + (1 - frac) * (h - top - bottom))
-        cv2.putText(img, label, (5, py + 4), font, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
+        put_text(img, label, (5, py + 4), 0.4, (60, 60, 60))
         xv = x0 + frac * (x1 - x0)
         px = int(left + frac * (w - left - right))
-        cv2.putText(img, f"{xv:.0f}", (px - 10, h - bottom + 18), font, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
-    cv2.putText(img, "step", (w // 2, h - 6), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        put_text(img, f"{xv:.0f}", (px - 10, h - bottom + 18), 0.4, (60, 60, 60))
+    put_text(img, "step", (w // 2, h - 6), 0.45)
     return img
 
 

@@ -1,0 +1,46 @@
+"""A manifest's samples, read back through the one shard reader: ``read_sample`` / ``iter_samples``.
+
+It sits above both ``datakit.manifest`` (which rows exist, where their shards are) and ``datakit.shards`` (how
+a row's arrays are stored), so neither of those has to import the other's reader to serve the other side.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+from datakit.manifest import read_manifest
+from datakit.schema import Sample
+from datakit.shards import ShardReader, sample_from_row
+from datakit.store_keys import is_url
+
+__all__ = ["iter_samples", "read_sample"]
+
+
+def _manifest_rows(manifest_path: str | Path) -> tuple[str, list[dict]]:
+    table = read_manifest(manifest_path)
+    p = str(manifest_path)
+    if is_url(p):
+        root = p.rsplit("/", 1)[0] if p.endswith(".parquet") else p.rstrip("/")
+    else:
+        root = str(Path(p).parent) if not Path(p).is_dir() else p
+    return root, table.to_pylist()
+
+
+def iter_samples(manifest_path: str | Path) -> Iterator[Sample]:
+    """Yield ``Sample``s in manifest order (opens each shard root once)."""
+    root, rows = _manifest_rows(manifest_path)
+    readers: dict[str, ShardReader] = {}
+    for row in rows:
+        r = row.get("root") or root
+        reader = readers.get(r) or readers.setdefault(r, ShardReader(r))
+        yield sample_from_row(reader, row)
+
+
+def read_sample(manifest_path: str | Path, row_index: int) -> Sample:
+    """Read the sample of one manifest row."""
+    root, rows = _manifest_rows(manifest_path)
+    if not 0 <= row_index < len(rows):
+        raise IndexError(f"{manifest_path}: row {row_index} out of range (manifest has {len(rows)} rows)")
+    row = rows[row_index]
+    return sample_from_row(ShardReader(row.get("root") or root), row)

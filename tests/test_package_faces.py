@@ -1,0 +1,170 @@
+"""Package layout: ``pointdit`` uses ``datakit`` only through its top level, and no module import cycle exists.
+
+Both are read from the source with ``ast`` (every import statement: module level, inside functions, under
+``TYPE_CHECKING``, relative ones), so an import that only runs on some code path counts as much as one at the top.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("datakit", "pointdit")
+
+
+def _modules() -> dict[str, tuple[Path, bool]]:
+    """Dotted module name -> (file, is a package ``__init__``) for every module of ``PACKAGES``."""
+    out: dict[str, tuple[Path, bool]] = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            is_pkg = parts[-1] == "__init__"
+            out[".".join(parts[:-1] if is_pkg else parts)] = (path, is_pkg)
+    return out
+
+
+def _imports(name: str, path: Path, is_pkg: bool) -> list[tuple[int, str, list[str]]]:
+    """(line, absolute module, imported names) of every import statement in the file."""
+    base = name.split(".") if is_pkg else name.split(".")[:-1]
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name, []) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                anchor = base[: len(base) - (node.level - 1)]
+                module = ".".join(anchor + ([node.module] if node.module else []))
+            else:
+                module = node.module or ""
+            found.append((node.lineno, module, [a.name for a in node.names]))
+    return found
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the modules of ``PACKAGES`` it imports. ``from pkg import sub`` names the submodule ``sub``;
+    ``import a.b.c`` the deepest module that exists (a function-level import counts like any other)."""
+    mods = _modules()
+
+    def owner(dotted: str) -> str | None:
+        while dotted and dotted not in mods:
+            dotted = dotted.rpartition(".")[0]
+        return dotted or None
+
+    graph: dict[str, set[str]] = {}
+    for name, (path, is_pkg) in mods.items():
+        edges: set[str] = set()
+        for _, module, names in _imports(name, path, is_pkg):
+            targets = [f"{module}.{n}" if f"{module}.{n}" in mods else module for n in names] or [module]
+            edges |= {o for t in targets if (o := owner(t)) is not None}
+        edges.discard(name)
+        graph[name] = edges
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle (a list of modules, first == last) if the graph has any, else None (iterative DFS)."""
+    state: dict[str, int] = {}  # 1 = on the current path, 2 = done
+    for start in sorted(graph):
+        if state.get(start):
+            continue
+        path, stack = [start], [iter(sorted(graph[start]))]
+        state[start] = 1
+        while stack:
+            nxt = next(stack[-1], None)
+            if nxt is None:
+                state[path.pop()] = 2
+                stack.pop()
+            elif state.get(nxt) == 1:
+                return path[path.index(nxt) :] + [nxt]
+            elif not state.get(nxt):
+                state[nxt] = 1
+                path.append(nxt)
+                stack.append(iter(sorted(graph.get(nxt, ()))))
+    return None
+
+
+def test_no_import_cycle_in_datakit_or_pointdit() -> None:
+    graph = import_graph()
+    assert {"datakit", "datakit.shards", "pointdit.model", "pointdit.configs"} <= set(graph)
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+def test_the_cycle_finder_sees_function_level_and_relative_imports(tmp_path: Path) -> None:
+    """The guard itself: a cycle closed only by an import inside a function, or by a relative import, is found."""
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "x.py").write_text("def f():\n    from pkg.y import g\n")
+    (pkg / "y.py").write_text("from . import x\nfrom .x import f\n")
+    got = {
+        (m, tuple(n))
+        for _, m, n in _imports("pkg.x", pkg / "x.py", False) + _imports("pkg.y", pkg / "y.py", False)
+    }
+    assert got == {("pkg.y", ("g",)), ("pkg", ("x",)), ("pkg.x", ("f",))}
+
+
+def test_pointdit_imports_datakit_only_from_its_top_level() -> None:
+    import datakit
+
+    offenders = []
+    for name, (path, is_pkg) in _modules().items():
+        if not name.startswith("pointdit"):
+            continue
+        for line, module, names in _imports(name, path, is_pkg):
+            where = f"{path.relative_to(ROOT)}:{line}"
+            if module.startswith("datakit."):
+                offenders.append(f"{where}: {module}")
+            elif module == "datakit":  # `import datakit` (no names) is the face itself
+                offenders += [
+                    f"{where}: datakit.{n} is not an export" for n in names if n not in datakit.__all__
+                ]
+    assert not offenders, "pointdit must import datakit's exports (from datakit import X):\n" + "\n".join(
+        offenders
+    )
+
+
+def _type_checking_names(tree: ast.Module) -> dict[str, tuple[str, str]]:
+    out = {}
+    for node in tree.body:
+        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
+            for imp in node.body:
+                assert isinstance(imp, ast.ImportFrom), ast.dump(imp)
+                out |= {(a.asname or a.name): (imp.module, a.name) for a in imp.names}
+    return out
+
+
+def test_datakit_exports_resolve_to_the_objects_their_modules_define() -> None:
+    import importlib
+
+    import datakit
+
+    tree = ast.parse((ROOT / "datakit" / "__init__.py").read_text(encoding="utf-8"))
+    assert _type_checking_names(tree) == datakit._EXPORTS  # what type checkers see is what runs
+    assert datakit.__all__ == sorted(datakit._EXPORTS) + ["__version__"]
+    for name, (module, attr) in datakit._EXPORTS.items():
+        assert getattr(datakit, name) is getattr(importlib.import_module(module), attr), name
+    assert set(dir(datakit)) >= set(datakit.__all__)
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        datakit.nope  # noqa: B018
+    from datakit import manifest  # a submodule still imports as one
+
+    assert manifest.__name__ == "datakit.manifest"
+
+
+def test_import_datakit_stays_light() -> None:
+    """``import datakit`` loads none of the heavy libraries (start-up time, DataLoader workers forked early)."""
+    code = (
+        "import sys, datakit\n"
+        "heavy = sorted(m for m in ('torch', 'numpy', 'zarr', 'pyarrow', 'cv2') if m in sys.modules)\n"
+        "print(','.join(heavy))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "", f"import datakit imported {out.stdout.strip()}"
