@@ -21,7 +21,8 @@ stream out of the loader is identical for 0, 1 or 3 workers. As the global batch
 the split into ranks.
 
 Augmentation randomness of the draw at position g comes from ``sample_rng(seed, g, id)``: independent of the
-worker count, and distinct for two draws of the same sample.
+worker count, and distinct for two draws of the same sample. Every generator here is derived by
+``datakit.seeding`` from the seed and keys naming its purpose.
 
 Resume. ``state_dict()`` holds ``step`` (per-rank batches consumed), the seed and a fingerprint of the
 source; ``load_state_dict(sd)`` before creating the DataLoader iterator makes the next batch exactly the
@@ -77,6 +78,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from datakit.augment import DEFAULT_TRAIN_PRESET, AugmentConfig, augment_into, sample_rng
 from datakit.prefetch import ReadAhead
+from datakit.seeding import seeded_rng
 from datakit.shards import MASK_SKY, MASK_VALID, DirectArray, ShardCache  # noqa: F401 - re-exported
 
 log = logging.getLogger("datakit.stream")
@@ -210,19 +212,19 @@ def load_rows(source: str | Path) -> RowIndex:
 # --- the sequence ---------------------------------------------------------------------------------------------
 
 
-def _rng(*words: int) -> np.random.Generator:
-    return np.random.Generator(
-        np.random.PCG64(np.random.SeedSequence([int(w) & 0xFFFFFFFFFFFFFFFF for w in words]))
-    )
+def _rng(seed: int, tag: int, *words: int) -> np.random.Generator:
+    # integer keys are SeedSequence words as they are (datakit.seeding): the sequence of SEQUENCE_VERSION 1
+    return seeded_rng(seed, tag, *words)
 
 
 class Sequence:
     """Global position -> row, a pure function of (rows, seed, mode, position)."""
 
-    def __init__(self, rows: RowIndex, seed: int, mode: str) -> None:
+    def __init__(self, rows: RowIndex, seed: int, mode: str, subset: np.ndarray | None = None) -> None:
         if mode not in ("draws", "epochs", "sequential"):
             raise ValueError(f"unknown sequence mode {mode!r}")
         self.rows, self.seed, self.mode = rows, int(seed), mode
+        self.subset = subset  # sequential only: position g is row subset[g] (None: row g)
         self._blocks: OrderedDict[int, np.ndarray] = OrderedDict()
         self._counts = np.array([len(r) for r in rows.comp_rows])
         self._offsets = np.concatenate([[0], np.cumsum(self._counts)[:-1]])
@@ -233,7 +235,9 @@ class Sequence:
     @property
     def length(self) -> int | None:
         """Number of positions (None: endless)."""
-        return len(self.rows) if self.mode == "sequential" else None
+        if self.mode != "sequential":
+            return None
+        return len(self.rows) if self.subset is None else len(self.subset)
 
     def _block(self, k: int) -> np.ndarray:
         b = self._blocks.get(k)
@@ -257,7 +261,7 @@ class Sequence:
         """Row numbers of positions [start, start + count)."""
         g = np.arange(start, start + count, dtype=np.int64)
         if self.mode == "sequential":
-            return g
+            return g if self.subset is None else self.subset[g]
         size = DRAW_BLOCK if self.mode == "draws" else len(self.rows)
         out = np.empty(count, np.int64)
         blocks = g // size
@@ -289,6 +293,7 @@ class PointMapStream(IterableDataset):
     ``augment``: an ``AugmentConfig``, a preset name (``datakit.augment.PRESETS``) or None (training:
     ``DEFAULT_TRAIN_PRESET``, stage2, which at S = 256 on 320x240 SceneNet is exactly stage 1); ignored in evaluation
     (``train=False``: shorter side to S, centre crop, every row once in order; the last batch may be short).
+    ``rows``: evaluation only, the manifest rows to read, in this order (default: every row).
     ``steps``: stop after this many per-rank batches (None: endless when training).
     ``epoch_size``: samples per epoch, overriding the mixture spec's (default: the total number of rows).
     """
@@ -313,6 +318,7 @@ class PointMapStream(IterableDataset):
         max_retries: int = 16,
         shard_cache: int = 64,
         prefetch: int | None = None,
+        rows: list[int] | np.ndarray | None = None,
     ) -> None:
         super().__init__()
         if resolution <= 0 or batch_size <= 0:
@@ -338,6 +344,14 @@ class PointMapStream(IterableDataset):
         else:
             self.augment = augment
         self.rows = load_rows(self.source)
+        self.eval_rows = None if rows is None else np.asarray(rows, np.int64).reshape(-1)
+        if self.eval_rows is not None:
+            bad = self.eval_rows[(self.eval_rows < 0) | (self.eval_rows >= len(self.rows))]
+            if self.train or bad.size:
+                raise ValueError(
+                    f"{self.source}: rows= selects evaluation rows (train=False) in [0, {len(self.rows)}); "
+                    f"got train={self.train}, rows out of range {bad[:5].tolist()}"
+                )
         if epoch_size is not None:
             if epoch_size <= 0:
                 raise ValueError(f"epoch_size must be positive, got {epoch_size}")
@@ -379,7 +393,7 @@ class PointMapStream(IterableDataset):
         """Per-rank batches in total (evaluation, or ``steps``); None when endless."""
         if self.train:
             return self.steps
-        total = -(-len(self.rows) // self.batch_size)
+        total = -(-self.sequence().length // self.batch_size)
         n = len(range(self.rank, total, self.world_size))
         return n if self.steps is None else min(n, self.steps)
 
@@ -465,7 +479,7 @@ class PointMapStream(IterableDataset):
 
     def sequence(self) -> Sequence:
         if self._sequence is None or self._sequence.seed != self.seed:
-            self._sequence = Sequence(self.rows, self.seed, self.mode)
+            self._sequence = Sequence(self.rows, self.seed, self.mode, self.eval_rows)
         return self._sequence
 
     def batch_positions(self, step: int) -> tuple[int, int]:
@@ -473,7 +487,7 @@ class PointMapStream(IterableDataset):
         start = (step * self.world_size + self.rank) * self.batch_size
         n = self.batch_size
         if self.mode == "sequential":
-            n = max(0, min(n, len(self.rows) - start))
+            n = max(0, min(n, self.sequence().length - start))
         return start, n
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
