@@ -130,7 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--baseline", action="store_true", help="also score the fronto-parallel-plane baseline")
     e.add_argument(
-        "--bf1-everywhere", action="store_true", help="BF1 on every benchmark, not only those whose data has the bf1 flag (HAMMER, iBims-1, Booster)"
+        "--bf1-everywhere",
+        action="store_true",
+        help="BF1 on every benchmark, not only those whose data has the bf1 flag (HAMMER, iBims-1, Booster)",
     )
     e.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
     e.add_argument(

@@ -71,6 +71,42 @@ def convert_tree(raw: Path, out: Path, limit: int | None = None) -> Path:
     return out
 
 
+def flag_as_benchmark(out: Path, name: str) -> Path:
+    """Give a converted tree's rows the evaluation flags the benchmark converter called ``name`` writes
+    (``bench_meta``: ``bf1`` true on HAMMER, iBims-1, Booster): the procedural trees stand in for the seven
+    benchmarks, so they carry what their namesakes' data would. The schema metadata is kept."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from datakit.sources._benchmarks import bench_meta
+
+    path = out / "manifest.parquet"
+    table = pq.read_table(path)
+    flags = bench_meta(name, 0.0, math.inf)
+    metas = [
+        json.dumps({**json.loads(m), **flags}, sort_keys=True) for m in table.column("meta_json").to_pylist()
+    ]
+    table = table.set_column(
+        table.schema.get_field_index("meta_json"), "meta_json", pa.array(metas, pa.string())
+    )
+    pq.write_table(table, path)
+    return out
+
+
+def eval_inputs(s, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reference pixels of one Sample (read back by ``datakit.iter_samples``): the evaluation transform applied
+    by ``augment_sample`` (shorter side to S, centre crop, nearest for points and masks), independently of the
+    loader's batch code that ``pointdit.evaluate`` reads through."""
+    import datakit
+
+    mask = datakit.encode_mask(s.valid, s.sky)
+    image, points, mask, _ = datakit.augment_sample(
+        s.image, s.points, mask, resolution, datakit.AugmentConfig.none(), rng=None
+    )
+    valid, _sky = datakit.decode_mask(mask)
+    return image, points.astype(np.float32), valid
+
+
 def write_spec(path: Path, names: list[str]) -> Path:
     lines = ["name: tiny-eval", "weighting: proportional", "datasets:"] + [
         f"  - {{name: {n}}}" for n in names
@@ -89,7 +125,7 @@ def world(tmp_path_factory):
     write_raw(base / "raw", SynthConfig(n=3, size=40, seed=0), progress=False)
     root = base / "shards"
     for name, n in SIZES.items():
-        convert_tree(base / "raw", root / name, limit=n)
+        flag_as_benchmark(convert_tree(base / "raw", root / name, limit=n), name)
     spec = write_spec(base / "eval.yaml", list(SIZES))
     ckpt, model = make_checkpoint(base / "run")
     return {"base": base, "root": root, "spec": spec, "ckpt": ckpt, "model": model}
@@ -148,7 +184,7 @@ def test_scores_match_metrics_on_the_eval_transform(full_run, world):
     cfg, report = full_run
     res = next(r for r in report.results if r["benchmark"] == "hammer")
     s = next(iter(datakit.iter_samples(str(world["root"] / "hammer" / "manifest.parquet"))))
-    image, gt, valid = ev.eval_inputs(s, RES)
+    image, gt, valid = eval_inputs(s, RES)
     assert image.shape == (RES, RES, 3) and gt.shape == (RES, RES, 3)
     x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
     pred = sample(world["model"], x, steps=1, init="zeros")[0].permute(1, 2, 0).numpy()
@@ -398,7 +434,9 @@ def test_a_mixture_parquet_is_split_into_its_benchmarks(world, tmp_path):
         ("kitti", "kitti", False),
     ]
     assert [ev.benchmark_size(b) for b in benches] == [SIZES["hammer"], SIZES["kitti"]]
-    ids = [s.sample_id for _, s in ev.iter_benchmark(benches[1])]
+    rows = ev.benchmark_rows(benches[1])
+    assert rows.tolist() == list(range(SIZES["hammer"], SIZES["hammer"] + SIZES["kitti"]))
+    ids = [i for batch in ev.eval_stream(benches[1], RES, 2, rows) for i in batch["id"]]
     import datakit
 
     assert ids == [
@@ -509,3 +547,126 @@ def test_cli_eval(world, tmp_path, capsys):
     res = json.loads((out / "benchmarks" / "procedural.json").read_text())
     assert res["n"] == 2 and res["settings"] == ["zeros-1step", "zeros-3step"]
     assert "Table 7 layout" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------------------ the data path
+
+
+def test_the_eval_stream_gives_the_reference_pixels_in_the_rows_order(world):
+    """Evaluation reads through PointMapStream(train=False): its batches hold exactly the evaluation transform of
+    each stored sample (uint8 image, float16 points that widen to the stored values, valid), in the order of
+    the rows asked for, the first ``limit`` of them."""
+    import datakit
+
+    bench = ev.resolve_benchmarks(str(world["root"] / "diode"), None)[0]
+    samples = list(datakit.iter_samples(str(bench.manifest)))
+    rows = ev.benchmark_rows(bench)
+    assert rows.tolist() == list(range(SIZES["diode"])) and ev.benchmark_rows(bench, 2).tolist() == [0, 1]
+    for order in ([0, 1, 2], [2, 0]):
+        batches = list(ev.eval_stream(bench, RES, 2, np.array(order)))
+        assert [len(b["id"]) for b in batches] == [2] * (len(order) // 2) + [1] * (len(order) % 2)
+        got = [(b, j) for b in batches for j in range(len(b["id"]))]
+        assert [b["id"][j] for b, j in got] == [samples[r].sample_id for r in order]
+        for (b, j), r in zip(got, order):
+            assert b["image"].dtype == torch.uint8 and b["points"].dtype == torch.float16
+            image, gt, valid = eval_inputs(samples[r], RES)
+            np.testing.assert_array_equal(b["image"][j].permute(1, 2, 0).numpy(), image)
+            np.testing.assert_array_equal(b["points"][j].float().permute(1, 2, 0).numpy(), gt)
+            np.testing.assert_array_equal(b["valid"][j].numpy(), valid)
+    from datakit import PointMapStream
+
+    with pytest.raises(ValueError, match=r"rows out of range \[7\]"):
+        PointMapStream(bench.manifest, RES, train=False, rows=[0, 7])
+    with pytest.raises(ValueError, match="train=True"):
+        PointMapStream(bench.manifest, RES, train=True, rows=[0])
+
+
+def _flagged_dataset(out: Path, name: str, flags: list[bool | None]) -> Path:
+    """Coordinate samples whose meta carries ``bf1`` as given (None: no flag, as a training set has)."""
+    from tests.fixtures.shards import coord_sample, write_dataset
+
+    samples = []
+    for i, flag in enumerate(flags):
+        s = coord_sample(name, i)
+        if flag is not None:
+            s.meta["bf1"] = flag
+        samples.append(s)
+    return write_dataset(out, name, len(samples), samples=samples)
+
+
+def test_bf1_comes_from_the_data_not_the_name(world, tmp_path):
+    # a dataset called "kitti" whose data asks for BF1 gets it; one called "hammer" without the flag does not
+    kitti = _flagged_dataset(tmp_path / "kitti", "kitti", [True, True])
+    hammer = _flagged_dataset(tmp_path / "hammer", "hammer", [None, None])
+    assert [(b.name, b.bf1) for b in ev.resolve_benchmarks(str(kitti), None)] == [("kitti", True)]
+    assert [(b.name, b.bf1) for b in ev.resolve_benchmarks(str(hammer), None)] == [("hammer", False)]
+    spec = write_spec(tmp_path / "s.yaml", ["kitti", "hammer"])
+    assert [b.bf1 for b in ev.resolve_benchmarks(str(spec), str(tmp_path))] == [True, False]
+    from datakit.mixture import build_mixture
+
+    mix = build_mixture(spec, tmp_path, tmp_path / "mix.parquet")
+    assert [(b.component, b.bf1) for b in ev.resolve_benchmarks(str(mix), None)] == [
+        ("kitti", True),
+        ("hammer", False),
+    ]
+    mixed = _flagged_dataset(tmp_path / "mixed", "booster", [True, None, False])
+    with pytest.raises(ValueError, match=r"1 rows have meta bf1 = true and 2 do not"):
+        ev.resolve_benchmarks(str(mixed), None)
+    # the flag decides what is scored; bf1_everywhere overrides it
+    cfg = EvalConfig(
+        checkpoint=str(world["ckpt"]),
+        mixture=str(hammer),
+        resolution=RES,
+        out=str(tmp_path / "r"),
+        device="cpu",
+        progress=False,
+    )
+    res = run_evaluation(cfg).results[0]
+    assert not res["bf1"] and "bf1" not in res["per_sample"][0]["zeros-1step"]
+    res = run_evaluation(replace(cfg, out=str(tmp_path / "r2"), bf1_everywhere=True)).results[0]
+    assert res["bf1"] and "bf1" in res["per_sample"][0]["zeros-1step"]
+    res = run_evaluation(replace(cfg, mixture=str(kitti), out=str(tmp_path / "r3"))).results[0]
+    assert res["bf1"] and "bf1" in res["per_sample"][0]["zeros-1step"]
+
+
+def test_unreadable_samples_are_counted_and_named_not_scored(world, tmp_path):
+    from tests.fixtures.shards import corrupt_shard, write_dataset
+
+    ds = write_dataset(tmp_path / "kitti", "kitti", 7, shard_size=3)
+    corrupt_shard(ds, "shard_00001")  # rows 3, 4, 5
+    cfg = EvalConfig(
+        checkpoint=str(world["ckpt"]),
+        mixture=str(ds),
+        resolution=RES,
+        out=str(tmp_path / "r"),
+        device="cpu",
+        batch_size=2,
+        progress=False,
+    )
+    res = run_evaluation(cfg).results[0]
+    assert res["skipped_unreadable"] == 3 and res["n"] == 4
+    assert [r["row"] for r in res["per_sample"]] == [0, 1, 2, 6]
+    assert [r["id"] for r in res["per_sample"]][-1].endswith("00006")
+    assert (
+        "Unreadable samples, not counted above (`datakit verify` names them): KITTI 3."
+        in (Path(cfg.out) / "report.md").read_text()
+    )
+    assert (
+        json.loads((Path(cfg.out) / "summary.json").read_text())["benchmarks"]["kitti"]["skipped_unreadable"]
+        == 3
+    )
+
+
+def test_best_and_worst_are_chosen_by_rel_p_without_repeats():
+    from pointdit.eval_pictures import choose_best_worst
+
+    recs = [{"row": i, "id": f"s{i}", "a": {"rel_p": rel}} for i, rel in enumerate([0.5, 0.1, 0.9, 0.3, 0.7])]
+    recs.append({"row": 5, "id": "s5", "a": None})  # not scored: never chosen
+    got = choose_best_worst(recs, "a", k=2)
+    assert [(kind, rank, row) for kind, rank, _rel, row, _id in got] == [
+        ("best", 1, 1),
+        ("best", 2, 3),
+        ("worst", 1, 2),
+        ("worst", 2, 4),
+    ]
+    assert [row for _, _, _, row, _ in choose_best_worst(recs[:3], "a", k=2)] == [1, 0, 2]

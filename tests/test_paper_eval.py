@@ -12,6 +12,7 @@ from pointdit import evaluate as ev
 from pointdit.evaluate import EvalConfig
 from pointdit.flow import sample
 from pointdit.metrics import evaluate_sample
+from tests.test_evaluate import eval_inputs
 
 RES = 16
 
@@ -44,7 +45,7 @@ def _predictions(bench, model):
 
     out = []
     for s in datakit.iter_samples(str(bench.manifest)):
-        image, gt, valid = ev.eval_inputs(s, RES)
+        image, gt, valid = eval_inputs(s, RES)
         x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
         pred = sample(model, x, steps=1, init="zeros")[0].permute(1, 2, 0)
         out.append((s.sample_id, pred, torch.from_numpy(gt), torch.from_numpy(valid)))
