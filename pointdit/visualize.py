@@ -4,8 +4,9 @@ Colours and text come from ``datakit.pictures`` (one colour map and one text sty
 exported here as ``colorize`` / ``save_png`` for the model side's callers).
 
 Point maps live in the normalised frame (centroid 0, mean distance 1); the z channel is shown with the
-ground truth's 1-99 percentile range, shared by the prediction of the same row, so that a person can
-compare the two at a glance; the error tile is the per-pixel Euclidean error.
+ground truth's 1-99 percentile range (near red, far blue, as in every depth picture of the toolkit), shared
+by the prediction of the same row, so that a person can compare the two at a glance; the error tile is the
+per-pixel Euclidean error (large = red).
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ def prediction_grid(image, gt_points, pred_points, mask) -> np.ndarray:
             lo, hi = float(gz.min()), float(gz.max())
         err = np.linalg.norm(pred[i] - gt[i], axis=0)
         err_hi = float(np.percentile(err[m], 99)) if m.any() else 1.0
-        tiles = [rgb, colorize(gz, lo, hi, m), colorize(pz, lo, hi), colorize(err, 0.0, err_hi, m)]
+        near_red = [colorize(-z, -hi, -lo, mk) for z, mk in ((gz, m), (pz, None))]  # as every depth picture
+        tiles = [rgb, *near_red, colorize(err, 0.0, err_hi, m)]
         rows.append(np.concatenate(tiles, axis=1))
     return np.concatenate(rows, axis=0)
 

@@ -38,7 +38,9 @@ def test_text_is_drawn_where_and_as_large_as_text_size_says() -> None:
     assert dark[:, 1].max() <= 2 + w + 1 and dark[:, 0].max() - dark[:, 0].min() <= h + 4
     tile = np.full((160, 200, 3), 90, np.uint8)
     labelled = P.label_tile(tile, "depth")
-    assert (labelled > 180).all(-1).any() and (labelled < 40).all(-1).any()  # white halo, black text (on grey 90)
+    assert (labelled > 180).all(-1).any() and (labelled < 40).all(
+        -1
+    ).any()  # white halo, black text (on grey 90)
     assert not (tile != 90).any()  # the input tile is left alone
 
 
@@ -47,3 +49,17 @@ def test_save_png_round_trips_rgb(tmp_path) -> None:
     rgb[..., 0] = 200  # red
     path = P.save_png(tmp_path / "sub" / "a.png", rgb)
     assert np.array_equal(cv2.imread(str(path))[..., ::-1], rgb)
+
+
+def test_prediction_grid_shows_near_in_red_like_every_depth_picture() -> None:
+    import torch
+
+    from pointdit.visualize import prediction_grid
+
+    z = torch.linspace(0.5, 3.0, 16).repeat(8, 1)  # near on the left
+    pts = torch.stack([torch.zeros_like(z), torch.zeros_like(z), z])[None]
+    grid = prediction_grid(torch.rand(1, 3, 8, 16), pts, pts, torch.ones(1, 8, 16, dtype=torch.bool))
+    assert grid.shape == (8, 64, 3)
+    for tile in (grid[:, 16:32], grid[:, 32:48]):  # GT z and predicted z
+        near, far = tile[4, 1].astype(int), tile[4, 14].astype(int)
+        assert near[0] > near[2] and far[2] > far[0]
