@@ -40,8 +40,7 @@ from typing import Any
 
 import torch
 
-from datakit.shards import ShardCache
-from datakit.stream import PointMapStream
+from datakit import PointMapStream, ShardCache
 
 # PointDiT-B training samples/s per H100 at 40 % MFU (docs/model.md)
 TARGETS = {256: 1700.0, 512: 360.0}

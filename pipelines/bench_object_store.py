@@ -128,8 +128,7 @@ def loader_s3_vs_local(
     server (the same shards uploaded), side by side: without read-ahead and with ``prefetch`` batches.
 
     ``datasets``: resolution -> a converted dataset directory. Starts and stops the server itself."""
-    from datakit.storage import open_store, publish_shard
-    from datakit.stream import PointMapStream
+    from datakit import PointMapStream, open_store, publish_shard
     from tests.s3server import S3Server
 
     out: list[dict] = []
