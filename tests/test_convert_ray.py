@@ -101,3 +101,47 @@ def test_cli_prints_the_three_counts(ray_session, raw_tree: Path, tmp_path: Path
     assert (tmp_path / "p.png").stat().st_size > 0
     assert datakit_main(["sources"]) == 0
     assert "procedural" in capsys.readouterr().out
+
+
+@pytest.mark.slow  # a Ray start of its own: ~18 s on the shared 2-core box
+def test_cli_started_session_leaves_no_ray_process(raw_tree: Path, tmp_path: Path) -> None:
+    """`datakit convert --workers 2` starts its own (loopback) Ray session; once the command has returned,
+    no process of that session is left (found by a marker in their inherited environment)."""
+    import os
+    import shutil
+    import tempfile
+    import time
+    import uuid
+
+    mark = uuid.uuid4().hex
+    ray_tmp = tempfile.mkdtemp(prefix="dkcli-", dir="/tmp")  # short: Ray's socket paths are limited
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1]), "RAY_TMPDIR": ray_tmp}
+    env["DATAKIT_TEST_MARK"] = mark
+    args = ["convert", "procedural", "--src", str(raw_tree), "--out", str(tmp_path / "o"), "--workers", "2"]
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "datakit.cli", *args, "--shard-size", "3", "--quiet"],
+            capture_output=True,
+            env=env,
+            timeout=240,
+        )
+        assert proc.returncode == 0, proc.stderr.decode()[-3000:]
+        assert b"discovered=10 converted=9 failed=1" in proc.stdout
+        deadline = time.time() + 10
+        while (left := _marked(mark)) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not left, f"processes of the conversion's Ray session outlived it: {left}"
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+
+
+def _marked(mark: str) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if f"DATAKIT_TEST_MARK={mark}".encode() in (entry / "environ").read_bytes():
+                    out.append(int(entry.name))
+            except OSError:
+                continue
+    return out
