@@ -34,6 +34,7 @@ if TYPE_CHECKING:
     )
     from datakit.samples import iter_samples, read_sample
     from datakit.schema import Sample
+    from datakit.seeding import seed_sequence, seeded_rng, torch_seed
     from datakit.shards import ShardCache, ShardReader, decode_mask, encode_mask, sample_from_row
     from datakit.storage import Store, open_store, publish_shard
     from datakit.stream import PointMapStream
@@ -74,6 +75,10 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "put_text": ("datakit.pictures", "put_text"),
     "text_size": ("datakit.pictures", "text_size"),
     "save_png": ("datakit.pictures", "save_png"),
+    # the one derivation of reproducible random streams
+    "seed_sequence": ("datakit.seeding", "seed_sequence"),
+    "seeded_rng": ("datakit.seeding", "seeded_rng"),
+    "torch_seed": ("datakit.seeding", "torch_seed"),
     # the command line's error handling, shared by the `pointdit` command
     "run_cli": ("datakit.cli", "run_cli"),
 }
@@ -107,7 +112,10 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "run_cli",
     "sample_from_row",
     "save_png",
+    "seed_sequence",
+    "seeded_rng",
     "text_size",
+    "torch_seed",
     "__version__",
 ]
 

@@ -30,11 +30,12 @@ never on the number of workers or ranks.
 from __future__ import annotations
 
 import math
-import zlib
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
+
+from datakit.seeding import seeded_rng
 
 # cv2 threads would fight the loader's worker processes for the same cores.
 cv2.setNumThreads(1)
@@ -168,11 +169,8 @@ DEFAULT_TRAIN_PRESET = (
 
 
 def sample_rng(seed: int, position: int, sample_id: str) -> np.random.Generator:
-    """The generator of one draw: a function of (seed, stream position, sample id) only."""
-    key = zlib.crc32(sample_id.encode("utf-8"))
-    return np.random.Generator(
-        np.random.PCG64(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0xA9, int(position), key]))
-    )
+    """The generator of one draw: a function of (seed, stream position, sample id) only (``datakit.seeding``)."""
+    return seeded_rng(seed, "augment", int(position), sample_id)
 
 
 # --- geometry ---------------------------------------------------------------------------------------------------

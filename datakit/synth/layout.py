@@ -12,6 +12,8 @@ import zlib
 
 import numpy as np
 
+from datakit.seeding import seed_sequence
+
 README_FILE = "README.txt"
 CONFIG_FILE = "synth.json"
 SCENES_DIR = "scenes"
@@ -63,8 +65,9 @@ def scene_id(split: str, index: int) -> str:
 
 
 def sample_seed(seed: int, split: str, index: int) -> np.random.SeedSequence:
-    """The seed of one sample: a pure function of (seed, split, index)."""
-    return np.random.SeedSequence([int(seed), zlib.crc32(split.encode("utf-8")), int(index)])
+    """The seed of one sample: a pure function of (seed, split, index). Derived by ``datakit.seeding`` from
+    the words this layout documents (the split as its CRC-32), so raw sets regenerate byte-identically."""
+    return seed_sequence(seed, zlib.crc32(split.encode("utf-8")), int(index))
 
 
 def encode_depth_mm(z: np.ndarray, sky: np.ndarray) -> np.ndarray:
