@@ -29,7 +29,7 @@ def shards(tmp_path_factory) -> Path:
     return root / "out"
 
 
-def _cfg(shards: Path, out: Path, steps: int, **extra: str):
+def _cfg(shards: Path, out: Path, steps: int | str, **extra: str):
     overrides = [
         f"data.source={shards / 'manifest.parquet'}",
         f"run.out={out}",
@@ -109,6 +109,18 @@ def test_stage1_to_stage2_new_resolution(shards: Path, tmp_path: Path) -> None:
 
     model, _ = load_model_from_checkpoint(tmp_path / "s2" / "checkpoints" / "last.pt", device="cpu")
     assert model.grid == (5, 5)
+
+
+def test_epochs_are_the_streams_steps_per_epoch(shards: Path, tmp_path: Path) -> None:
+    """12 samples at a global batch of 5: one epoch is the stream's 12 // 5 = 2 steps (not a ceiling's 3), for
+    the run's length (optim.epochs) and for the warm-up alike."""
+    run = tmp_path / "run"
+    extra = {"data.global_batch": "5", "optim.epochs": "1", "optim.warmup_epochs": "1"}
+    res = train(_cfg(shards, run, "null", **extra))  # null: the run length comes from optim.epochs
+    assert res.step == 2
+    peak = 1e-2 * 5 / 256  # optim.blr x global batch / 256
+    assert _log(run, "lr") == pytest.approx([0.0, peak / 2])  # steps 0 and 1 of a 2-step warm-up
+    assert _log(run, "epoch") == [0.5, 1.0]
 
 
 def _free_port() -> int:
