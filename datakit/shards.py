@@ -225,6 +225,7 @@ class ShardReader:
         self._open: OrderedDict[tuple[str, str], tuple[Any, Any, Any]] = OrderedDict()
         self._versions: dict[str, int] = {}
         self._lock = threading.RLock()  # the loader's read-ahead threads share one reader (datakit.prefetch)
+        self._opening: dict[tuple[str, str], threading.Lock] = {}  # one opener per group, groups in parallel
 
     def _url(self, key: str) -> str:
         return self.store.join(key) if self.store is not None else self.root.rstrip("/") + "/" + key
@@ -269,19 +270,28 @@ class ShardReader:
     def arrays(self, shard: str, group: str) -> tuple[Any, Any, Any]:
         """(image, points, mask) array objects of one group (``DirectArray`` or zarr arrays)."""
         key = _check_location(shard, group)
+        k = (key, group)
         with self._lock:
-            arrs = self._open.get((key, group))
+            arrs = self._open.get(k)
+            if arrs is not None:
+                self._open.move_to_end(k)
+                return arrs
+            opening = self._opening.setdefault(k, threading.Lock())
+        # opening costs round trips on an object store: threads opening other groups do not wait for this one
+        with opening:
+            with self._lock:
+                arrs = self._open.get(k)
             if arrs is None:
                 self.format_version(shard)
                 arrs = self._open_arrays(key, group)
-                self._open[(key, group)] = arrs
-                while len(self._open) > self.capacity:
-                    _, old = self._open.popitem(last=False)
-                    for a in old:
-                        if isinstance(a, DirectArray):
-                            a.close()
-            else:
-                self._open.move_to_end((key, group))
+                with self._lock:
+                    self._open[k] = arrs
+                    self._opening.pop(k, None)
+                    while len(self._open) > self.capacity:
+                        _, old = self._open.popitem(last=False)
+                        for a in old:
+                            if isinstance(a, DirectArray):
+                                a.close()
         return arrs
 
     def read(self, shard: str, group: str, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

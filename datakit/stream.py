@@ -316,7 +316,7 @@ class PointMapStream(IterableDataset):
         steps: int | None = None,
         epoch_size: int | None = None,
         max_retries: int = 16,
-        shard_cache: int = 64,
+        shard_cache: int | None = None,
         prefetch: int | None = None,
         rows: list[int] | np.ndarray | None = None,
     ) -> None:
@@ -333,9 +333,6 @@ class PointMapStream(IterableDataset):
         self.batch_size = int(batch_size)
         self.steps = steps
         self.max_retries = max_retries
-        self.shard_cache = shard_cache
-        # batches read ahead per worker (datakit.prefetch); default: 2 from an object store, 0 from local disk
-        self.prefetch = int(prefetch) if prefetch is not None else (2 if "://" in self.source else 0)
         self._ahead: ReadAhead | None = None
         if not self.train:
             self.augment = AugmentConfig.preset("none")
@@ -344,6 +341,12 @@ class PointMapStream(IterableDataset):
         else:
             self.augment = augment
         self.rows = load_rows(self.source)
+        remote = any("://" in root for root in self.rows.roots)  # shards on an object store
+        # open shard groups kept per process: locally each holds file descriptors (64); on an object store
+        # only its small indexes, and reopening one costs round trips (4096)
+        self.shard_cache = int(shard_cache) if shard_cache is not None else (4096 if remote else 64)
+        # batches read ahead per worker (datakit.prefetch); default: 2 from an object store, 0 from local disk
+        self.prefetch = int(prefetch) if prefetch is not None else (2 if remote else 0)
         self.eval_rows = None if rows is None else np.asarray(rows, np.int64).reshape(-1)
         if self.eval_rows is not None:
             bad = self.eval_rows[(self.eval_rows < 0) | (self.eval_rows >= len(self.rows))]

@@ -67,7 +67,10 @@ def test_mixture_at_s3_streams_bit_identical_to_local(uploaded, s3_env, tmp_path
     kw = dict(resolution=16, batch_size=4, seed=5, augment="stage2")
     local = _take(PointMapStream(local_mix, prefetch=0, **kw), 6)
     remote = PointMapStream(s3_mix, **kw)
-    assert remote.prefetch == 2  # read-ahead is on by default for a URL
+    assert remote.prefetch == 2 and remote.shard_cache == 4096  # read-ahead and a big index cache for a URL
+    local_file_s3_roots = build_mixture(spec, uploaded["url"], tmp_path / "s3roots.parquet")
+    assert PointMapStream(local_file_s3_roots, **kw).prefetch == 2  # decided by where the shards are
+    assert PointMapStream(local_mix, **kw).prefetch == 0 and PointMapStream(local_mix, **kw).shard_cache == 64
     _assert_same(local, _take(remote, 6))
     assert remote._ahead is not None and remote._ahead.hits > 0  # the samples did come through read-ahead
     _assert_same(
