@@ -101,6 +101,7 @@ time.sleep(300)
 """
 
 
+@pytest.mark.slow  # a Ray start of its own: ~15 s on the shared 2-core box
 def test_killed_driver_takes_its_ray_processes_along(ray_tmp: Path) -> None:
     """kill -9 of a driver: its Ray processes (agents included, which Ray leaves for ~60 s) go within 15 s."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
