@@ -45,25 +45,27 @@ def _imports(name: str, path: Path, is_pkg: bool) -> list[tuple[int, str, list[s
     return found
 
 
-def import_graph() -> dict[str, set[str]]:
-    """Module -> the modules of ``PACKAGES`` it imports. ``from pkg import sub`` names the submodule ``sub``;
-    ``import a.b.c`` the deepest module that exists (a function-level import counts like any other)."""
+def import_graph() -> tuple[dict[str, set[str]], list[str]]:
+    """(module -> the modules of ``PACKAGES`` it imports, imports of ``PACKAGES`` that name no module).
+
+    ``from pkg import sub`` names the submodule ``sub``, ``from pkg import name`` the package; an import inside a
+    function counts like any other. A missing module is listed rather than guessed at, so that a broken import
+    can neither hide a cycle nor fake one."""
     mods = _modules()
-
-    def owner(dotted: str) -> str | None:
-        while dotted and dotted not in mods:
-            dotted = dotted.rpartition(".")[0]
-        return dotted or None
-
     graph: dict[str, set[str]] = {}
+    missing: list[str] = []
     for name, (path, is_pkg) in mods.items():
         edges: set[str] = set()
-        for _, module, names in _imports(name, path, is_pkg):
-            targets = [f"{module}.{n}" if f"{module}.{n}" in mods else module for n in names] or [module]
-            edges |= {o for t in targets if (o := owner(t)) is not None}
+        for line, module, names in _imports(name, path, is_pkg):
+            if module.split(".")[0] not in PACKAGES:
+                continue
+            if module not in mods:
+                missing.append(f"{path.relative_to(ROOT)}:{line}: {module}")
+                continue
+            edges |= {f"{module}.{n}" if f"{module}.{n}" in mods else module for n in names} or {module}
         edges.discard(name)
         graph[name] = edges
-    return graph
+    return graph, missing
 
 
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -89,8 +91,9 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 
 def test_no_import_cycle_in_datakit_or_pointdit() -> None:
-    graph = import_graph()
+    graph, missing = import_graph()
     assert {"datakit", "datakit.shards", "pointdit.model", "pointdit.configs"} <= set(graph)
+    assert not missing, "imports of modules that do not exist:\n" + "\n".join(missing)
     cycle = find_cycle(graph)
     assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
 
