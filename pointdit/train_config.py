@@ -2,7 +2,8 @@
 
 Every knob is a plain field (nanoGPT style). The learning rate is derived, never typed in: lr = blr x global
 batch / 256 (JiT / the paper's appendix A.3), with a per-iteration linear warm-up over ``warmup_epochs``.
-One epoch is ``data.epoch_size`` samples when set, else the number of samples in the training source.
+One epoch is ``data.epoch_size`` samples when set, else the number of samples in the training source; in
+steps it is the stream's ``PointMapStream.steps_per_epoch`` (epoch size // global batch), the one definition.
 
 Every field states its type and allowed values once (``pointdit.fieldcheck``); ``load_config`` and
 ``TrainConfig.validate`` check the whole tree, and the model it describes, before any work starts, so a bad
