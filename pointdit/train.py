@@ -73,8 +73,9 @@ def draw_time_and_noise(
     whatever rank or worker sees the sample and whatever else is in its batch.
 
     On CUDA the generators live on the GPU: eps is drawn where it is used, with no host-side randn (a CPU
-    generator fills ~50 ms of noise per 512x512 sample, seconds per step) and no pageable host->device copy
-    (which would make the host wait for the GPU every step). Each device's draws are reproducible on it."""
+    generator took ~56 ms per 512x512 sample on a loaded dev core: seconds per step) and no pageable
+    host->device copy (which makes the host wait for the GPU every step). Each device's draws are
+    reproducible on it."""
     from pointdit.flow import sample_noise, sample_t
 
     gen_device = device if device.type == "cuda" else torch.device("cpu")
