@@ -23,12 +23,9 @@ from pointdit.anchor_search import RATIO_EPS, anchor_search, weighted_l1_scale
 from pointdit.metric_inputs import (
     ArrayLike,
     as_float64,
-    as_mask,
     as_tensor,
-    check_depth,
-    check_finite,
-    check_points,
-    check_positive_depth,
+    checked_depth_pair,
+    checked_point_pair,
     where,
 )
 
@@ -157,13 +154,7 @@ def align_points_affine(
 
     The aligned prediction is ``s * pred + t``.
     """
-    q = as_float64(gt, "gt points", sample_id)
-    p = as_float64(pred, "pred points", sample_id, q.device)
-    check_points(p, q, sample_id)
-    m = as_mask(mask, q.shape[:2], sample_id, q.device)
-    p_lr, q_lr = lowres_samples(m, p, q)
-    check_finite(q_lr, "gt points", sample_id)
-    check_finite(p_lr, "pred points", sample_id)
+    p_lr, q_lr = checked_point_pair(pred, gt, mask, sample_id, lowres_samples)
     if not bool((q_lr.norm(dim=-1) > 0).all()):
         raise ValueError(f"gt points at the camera centre (|q| = 0) inside the mask{where(sample_id)}")
     scale, shift = align_points(p_lr, q_lr)
@@ -174,13 +165,6 @@ def align_depth_affine(
     pred: ArrayLike, gt: ArrayLike, mask: ArrayLike, sample_id: str | None = None
 ) -> tuple[float, float]:
     """Scale a and shift b minimising sum w_i |a d_i + b - g_i|, w = 1/g, on the 64x64 set (exact L1 optimum)."""
-    g = as_float64(gt, "gt depth", sample_id)
-    d = as_float64(pred, "pred depth", sample_id, g.device)
-    check_depth(d, g, sample_id)
-    m = as_mask(mask, g.shape, sample_id, g.device)
-    d_lr, g_lr = lowres_samples(m, d, g)
-    check_finite(g_lr, "gt depth", sample_id)
-    check_finite(d_lr, "pred depth", sample_id)
-    check_positive_depth(g_lr, sample_id)
+    d_lr, g_lr = checked_depth_pair(pred, gt, mask, sample_id, lowres_samples)
     scale, shift = align_depth(d_lr, g_lr)
     return float(scale), float(shift)

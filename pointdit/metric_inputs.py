@@ -7,6 +7,8 @@ check them here, once, before any computation; the formulas and the search behin
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
@@ -98,3 +100,36 @@ def check_positive_depth(g: torch.Tensor, sample_id: str | None) -> None:
     """``g`` holds the ground-truth depths inside the mask only (the weights 1/g and the ratios need g > 0)."""
     if not bool((g > 0).all()):
         raise ValueError(f"gt depth <= 0 inside the mask{where(sample_id)}")
+
+
+Select = Callable[..., tuple[torch.Tensor, ...]]
+
+
+def checked_point_pair(
+    pred: ArrayLike, gt: ArrayLike, mask: ArrayLike, sample_id: str | None, select: Select
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(pred, gt) points as float64 on gt's device, reduced by ``select(mask, p, q)`` (all valid pixels or the
+    64x64 sample set) and checked finite there: the one entry check of every point alignment and metric."""
+    q = as_float64(gt, "gt points", sample_id)
+    p = as_float64(pred, "pred points", sample_id, q.device)
+    check_points(p, q, sample_id)
+    m = as_mask(mask, q.shape[:2], sample_id, q.device)
+    p, q = select(m, p, q)
+    check_finite(q, "gt points", sample_id)
+    check_finite(p, "pred points", sample_id)
+    return p, q
+
+
+def checked_depth_pair(
+    pred: ArrayLike, gt: ArrayLike, mask: ArrayLike, sample_id: str | None, select: Select
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The depth counterpart of ``checked_point_pair``; ground truth must also be positive inside the mask."""
+    g = as_float64(gt, "gt depth", sample_id)
+    d = as_float64(pred, "pred depth", sample_id, g.device)
+    check_depth(d, g, sample_id)
+    m = as_mask(mask, g.shape, sample_id, g.device)
+    d, g = select(m, d, g)
+    check_finite(g, "gt depth", sample_id)
+    check_finite(d, "pred depth", sample_id)
+    check_positive_depth(g, sample_id)
+    return d, g

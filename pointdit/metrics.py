@@ -41,6 +41,8 @@ from pointdit.metric_inputs import (
     check_finite,
     check_points,
     check_positive_depth,
+    checked_depth_pair,
+    checked_point_pair,
     valid_values,
     where,
 )
@@ -162,13 +164,7 @@ def point_metrics(
     aligned_pred: ArrayLike, gt: ArrayLike, mask: ArrayLike, sample_id: str | None = None
 ) -> dict[str, float]:
     """Rel^p and delta1^p of an aligned point map on every valid pixel."""
-    q = as_float64(gt, "gt points", sample_id)
-    p = as_float64(aligned_pred, "pred points", sample_id, q.device)
-    check_points(p, q, sample_id)
-    m = as_mask(mask, q.shape[:2], sample_id, q.device)
-    p, q = valid_values(m, p, q)
-    check_finite(q, "gt points", sample_id)
-    check_finite(p, "pred points", sample_id)
+    p, q = checked_point_pair(aligned_pred, gt, mask, sample_id, valid_values)
     return {"rel": float(rel_points(p, q)), "delta1": float(delta1_points(p, q))}
 
 
@@ -176,14 +172,7 @@ def depth_metrics(
     aligned_pred: ArrayLike, gt: ArrayLike, mask: ArrayLike, sample_id: str | None = None
 ) -> dict[str, float]:
     """Rel^d and delta1^d of an aligned depth map on every valid pixel (MoGe's delta1 quirk kept on purpose)."""
-    g = as_float64(gt, "gt depth", sample_id)
-    d = as_float64(aligned_pred, "pred depth", sample_id, g.device)
-    check_depth(d, g, sample_id)
-    m = as_mask(mask, g.shape, sample_id, g.device)
-    d, g = valid_values(m, d, g)
-    check_finite(g, "gt depth", sample_id)
-    check_finite(d, "pred depth", sample_id)
-    check_positive_depth(g, sample_id)
+    d, g = checked_depth_pair(aligned_pred, gt, mask, sample_id, valid_values)
     return {"rel": float(rel_depth(d, g)), "delta1": float(delta1_depth(d, g))}
 
 
