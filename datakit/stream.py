@@ -47,7 +47,8 @@ when any sample of the batch is stored as float32 (a shard group beyond float16'
 float32 option) -- in both cases exactly the stored values, never rounded; ``valid`` / ``sky`` (B,S,S) bool;
 ``id`` / ``dataset`` list[str], ``step`` (per-rank batch index), ``skipped`` (the producing process's
 cumulative skip count), ``worker``, ``pid``. That is 11 bytes a pixel instead of 26 with float32 image and
-points. The trainer widens on its device with ``pointdit.batch.to_device`` (pinned, non-blocking copies;
+points, and a DataLoader worker allocates each batch in shared memory, so only a handle is sent (points stay
+float16 on the worker: widening there would double their bytes for nothing). The trainer widens on its device with ``pointdit.batch.to_device`` (pinned, non-blocking copies;
 image / 255 -> float32 in [0,1], points -> float32). In evaluation the last batch of a rank may be short,
 and ranks may differ by one batch.
 
