@@ -218,8 +218,12 @@ def test_compiled_model_matches_eager() -> None:
         loss.backward()
         return loss.detach(), [p.grad.clone() for p in model.trainable_parameters()]
 
+    from torch._dynamo.utils import counters
+
     eager_loss, eager_grads = run(module)
+    counters.clear()
     compiled_loss, compiled_grads = run(torch.compile(module))
+    assert counters["stats"]["unique_graphs"] >= 1  # really compiled, not an eager fallback
     torch.testing.assert_close(compiled_loss, eager_loss, rtol=1e-5, atol=1e-6)
     for a, b in zip(compiled_grads, eager_grads):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
