@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     from datakit.augment import DEFAULT_TRAIN_PRESET, PRESETS, AugmentConfig
     from datakit.augment import augment as augment_sample
     from datakit.cli import run_cli
+    from datakit.fields import FieldError, Rule, build_dataclass, check_dataclass, checked, coerce_value
     from datakit.manifest import manifest_metadata, read_manifest
     from datakit.mixture import MixtureSpec, load_spec, read_parquet_schema
     from datakit.pictures import (
@@ -36,7 +37,7 @@ if TYPE_CHECKING:
     from datakit.schema import Sample
     from datakit.seeding import seed_sequence, seeded_rng, torch_seed
     from datakit.shards import ShardCache, ShardReader, decode_mask, encode_mask, sample_from_row
-    from datakit.storage import Store, open_store, publish_shard
+    from datakit.storage import Store, atomic_write, open_store, parse_temp_name, publish_shard, temp_path
     from datakit.stream import PointMapStream
 
 # public name -> (module, attribute). ``augment_sample`` is ``datakit.augment.augment`` under a name of its own:
@@ -67,6 +68,10 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "Store": ("datakit.storage", "Store"),
     "open_store": ("datakit.storage", "open_store"),
     "publish_shard": ("datakit.storage", "publish_shard"),
+    # the one atomic write and its temporary-name scheme (.tmp-<pid>-<uuid>-<name>)
+    "atomic_write": ("datakit.storage", "atomic_write"),
+    "temp_path": ("datakit.storage", "temp_path"),
+    "parse_temp_name": ("datakit.storage", "parse_temp_name"),
     # pictures: the one colour map and text style
     "colorize": ("datakit.pictures", "colorize"),
     "depth_colormap": ("datakit.pictures", "depth_colormap"),
@@ -79,6 +84,13 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "seed_sequence": ("datakit.seeding", "seed_sequence"),
     "seeded_rng": ("datakit.seeding", "seeded_rng"),
     "torch_seed": ("datakit.seeding", "torch_seed"),
+    # the one field coercer: a YAML value or CLI string -> the declared type, checked against its rule
+    "Rule": ("datakit.fields", "Rule"),
+    "checked": ("datakit.fields", "checked"),
+    "FieldError": ("datakit.fields", "FieldError"),
+    "coerce_value": ("datakit.fields", "coerce_value"),
+    "build_dataclass": ("datakit.fields", "build_dataclass"),
+    "check_dataclass": ("datakit.fields", "check_dataclass"),
     # the command line's error handling, shared by the `pointdit` command
     "run_cli": ("datakit.cli", "run_cli"),
 }
@@ -86,14 +98,21 @@ _EXPORTS: dict[str, tuple[str, str]] = {
 __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "AugmentConfig",
     "DEFAULT_TRAIN_PRESET",
+    "FieldError",
     "MixtureSpec",
     "PRESETS",
     "PointMapStream",
+    "Rule",
     "Sample",
     "ShardCache",
     "ShardReader",
     "Store",
+    "atomic_write",
     "augment_sample",
+    "build_dataclass",
+    "check_dataclass",
+    "checked",
+    "coerce_value",
     "colorize",
     "decode_mask",
     "depth_colormap",
@@ -104,6 +123,7 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "load_spec",
     "manifest_metadata",
     "open_store",
+    "parse_temp_name",
     "publish_shard",
     "put_text",
     "read_manifest",
@@ -114,6 +134,7 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "save_png",
     "seed_sequence",
     "seeded_rng",
+    "temp_path",
     "text_size",
     "torch_seed",
     "__version__",

@@ -27,12 +27,13 @@ from pathlib import Path
 from typing import Any
 
 from datakit import manifest as mf
+from datakit.fields import Rule, check_value
 from datakit.outlock import writer_lock
 from datakit.publish import loc, out_location, write_shard_at
 from datakit.schema import Sample
 from datakit.shards import SHARDS_DIR, write_shard
 from datakit.sources import SampleRef, Source, get_source, parse_options
-from datakit.storage import is_url
+from datakit.storage import atomic_write, is_url, parse_temp_name
 
 PARTS_DIR = "parts"
 PLAN_FILE = "plan.json"
@@ -201,9 +202,8 @@ def _atomic_write_json(path: Path | str, obj: Any) -> None:
     if is_url(path):
         return mf.write_json_at(path, obj)  # one PUT: visible whole or not at all
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    tmp.write_text(json.dumps(obj, default=mf._json_default))
-    os.replace(tmp, path)
+    data = json.dumps(obj, default=mf._json_default).encode()
+    atomic_write(path, lambda f: f.write(data), fsync=False)  # the rename publishes it; no fsync, as before
 
 
 def _load_part(out: Path | str, name: str) -> dict | None:
@@ -271,12 +271,8 @@ def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfi
 
 def check_config(cfg: ConvertConfig) -> None:
     """Refuse a bad configuration before anything is read or written; each error names field and value."""
-    if cfg.shard_size is None or int(cfg.shard_size) < 1:
-        raise ValueError(f"shard_size={cfg.shard_size!r} is not allowed: must be an integer >= 1")
-    if cfg.limit is not None and int(cfg.limit) < 1:
-        raise ValueError(f"limit={cfg.limit!r} is not allowed: must be an integer >= 1 (or unset for all)")
-    if cfg.workers is not None and int(cfg.workers) < 1:
-        raise ValueError(f"workers={cfg.workers!r} is not allowed: must be an integer >= 1 (or unset)")
+    for name, typ in (("shard_size", int), ("limit", int | None), ("workers", int | None)):  # None: all
+        check_value(getattr(cfg, name), typ, Rule(ge=1), name)  # "limit=0: expected an integer >= 1 or null"
     if not is_url(cfg.out) and Path(cfg.out).exists() and not Path(cfg.out).is_dir():
         raise ValueError(
             f"out={str(cfg.out)!r} is an existing file; --out must be a directory (new or a "
@@ -308,11 +304,17 @@ def remove_stale_temps(out: Path) -> list[Path]:
     """Remove the temporary shards and part files an earlier (crashed) run left under ``out``.
 
     Only called with the writer lock held, so no other conversion is writing here; only this engine's own
-    temporary names are touched (``shards/.tmp-shard_*``, ``parts/.tmp-*``), never anything else.
+    temporary names are touched (``datakit.storage``'s ``.tmp-<pid>-<uuid>-<name>`` in ``shards/`` and
+    ``parts/``, and ``shards/.tmp-shard_*`` of earlier versions), never anything else.
     """
     removed: list[Path] = []
-    for pattern in (f"{SHARDS_DIR}/.tmp-shard_*", f"{PARTS_DIR}/.tmp-*"):
-        for p in out.glob(pattern):
+    for sub in (SHARDS_DIR, PARTS_DIR):
+        for p in sorted(out.glob(f"{sub}/.tmp-*")):
+            ours = parse_temp_name(p.name) is not None or (
+                sub == SHARDS_DIR and p.name.startswith(".tmp-shard_")
+            )
+            if not ours:
+                continue
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p, ignore_errors=True)
             else:

@@ -35,10 +35,7 @@ absolute path is refused. Decoded points must be finite.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import threading
-import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,7 +46,7 @@ import numpy as np
 from datakit.schema import Sample
 from datakit.shard_codecs import ImageCodecSpec, zarr_codecs
 from datakit.shard_direct import DirectArray, ShardCorruptError, _NotDirect
-from datakit.storage import Store, StoreError, check_key, is_url, open_store
+from datakit.storage import Store, StoreError, atomic_dir, check_key, is_url, open_store
 
 SHARD_FORMAT_VERSION = 2
 READABLE_FORMAT_VERSIONS = (1, 2)
@@ -127,7 +124,6 @@ def write_shard(
     shards_dir = out_root / SHARDS_DIR
     shards_dir.mkdir(parents=True, exist_ok=True)
     final = shards_dir / f"{shard_name}.zarr"
-    tmp = shards_dir / f".tmp-{shard_name}-{uuid.uuid4().hex[:8]}.zarr"
     points_codec, image_serializer = zarr_codecs(ZSTD_LEVEL, spec)
 
     by_res: dict[str, list[int]] = {}
@@ -135,7 +131,7 @@ def write_shard(
         by_res.setdefault(group_name(s.height, s.width), []).append(i)
 
     placed: dict[int, StoredSample] = {}
-    try:
+    with atomic_dir(final) as tmp:  # .tmp-<pid>-<uuid>-<name>.zarr, renamed into place
         root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
         root.attrs["shard_format_version"] = SHARD_FORMAT_VERSION
         for gname, idxs in by_res.items():
@@ -172,12 +168,6 @@ def write_shard(
             )
             for j, i in enumerate(idxs):
                 placed[i] = StoredSample(f"{SHARDS_DIR}/{shard_name}.zarr", gname, j, pdtype)
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return [placed[i] for i in range(len(samples))]
 
 

@@ -16,9 +16,13 @@ Object stores are configured by the standard environment alone (``AWS_ENDPOINT_U
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import uuid
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import BinaryIO, Protocol, runtime_checkable
 
 from datakit.store_keys import StoreError, check_key, is_url
 
@@ -26,13 +30,74 @@ __all__ = [
     "LocalStore",
     "Store",
     "StoreError",
+    "atomic_dir",
+    "atomic_write",
     "check_key",
     "is_url",
     "join_location",
     "open_store",
+    "parse_temp_name",
     "publish_shard",
     "split_location",
+    "temp_path",
 ]
+
+
+# -- atomic local writes: one temporary-name scheme for every file and directory written in place --------------
+# ``.tmp-<pid>-<8 hex>-<final name>`` in the final name's own directory: unique per writer and per call (two
+# threads of one process never collide), on the same file system (so the rename is atomic), and parseable, so
+# every stale-temporary clean-up (the trainer's checkpoints, the conversion's shards and parts) recognises the
+# same names and can tell whose writer it was. Names of the form ``.tmp-<pid>-<final name>`` (written before
+# the uuid part) parse too, with an empty uuid.
+TEMP_PREFIX = ".tmp-"
+_TEMP_RE = re.compile(r"^\.tmp-(\d+)-(?:([0-9a-f]{8})-)?(.+)$")
+
+
+def temp_path(path: str | os.PathLike) -> Path:
+    """A fresh temporary name beside ``path`` (``.tmp-<pid>-<uuid>-<name>``); nothing is created."""
+    path = Path(path)
+    return path.with_name(f"{TEMP_PREFIX}{os.getpid()}-{uuid.uuid4().hex[:8]}-{path.name}")
+
+
+def parse_temp_name(name: str) -> tuple[int, str] | None:
+    """(writer pid, final name) of a temporary name of this scheme, else None."""
+    m = _TEMP_RE.match(name)
+    return (int(m.group(1)), m.group(3)) if m else None
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None], fsync: bool = True) -> Path:
+    """Write ``path`` whole or not at all: ``write(f)`` fills a temporary file beside it, which is flushed
+    (and fsynced: a power cut cannot leave an empty file under the real name) and renamed into place. On any
+    failure the temporary file is removed and the old ``path``, if any, is untouched."""
+    path = Path(path)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+@contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """A directory written whole or not at all: fill the yielded temporary directory (same naming scheme,
+    beside ``path``); on a clean exit it replaces ``path`` (an existing one is removed first), on an error it
+    is removed. Readers see the old directory or the new one, never a half-written one."""
+    path = Path(path)
+    tmp = temp_path(path)
+    try:
+        yield tmp
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 @runtime_checkable
@@ -115,12 +180,7 @@ class LocalStore:
     def write_bytes(self, key: str, data: bytes) -> None:
         path = self._path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.parent / f".tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}-{path.name}"
-        try:
-            tmp.write_bytes(data)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        atomic_write(path, lambda f: f.write(data), fsync=False)  # many small objects: no fsync each
 
     def create_exclusive(self, key: str, data: bytes) -> bool:
         path = self._path(key)

@@ -1,7 +1,7 @@
 """Checkpoints: ``RUN/checkpoints/step_<8 digits>.pt`` plus ``last.pt``, written atomically, read safely.
 
-Writing: a checkpoint goes to ``.tmp-<pid>-<name>`` in the same directory, is flushed to disk, then renamed
-into place, so a write killed at any moment leaves the previous checkpoint untouched and never a half file
+Writing: a checkpoint goes to ``.tmp-<pid>-<uuid>-<name>`` in the same directory (``datakit.atomic_write``,
+the one temporary-name scheme), is flushed to disk, then renamed into place, so a write killed at any moment leaves the previous checkpoint untouched and never a half file
 under a real name. ``last.pt`` is a hard link to the newest step file (a copy where links are not supported).
 A kill can still leave the temporary file behind (up to a checkpoint's size); ``remove_stale_temps`` deletes
 those at the next start-up, and only those whose writer is gone.
@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from datakit import atomic_write, parse_temp_name, temp_path
+
 STEP_RE = re.compile(r"^step_(\d{8})\.pt$")
-TEMP_RE = re.compile(r"^\.tmp-(\d+)-(step_\d{8}|last)\.pt$")
 REQUIRED_KEYS = ("model", "ema1", "ema2", "optimizer", "step", "loader", "rng", "config")
 # What a pre-format-2 checkpoint needs beyond tensors: NumPy's RNG state, one uint32 ndarray (the dtype's
 # class, numpy.dtypes.UInt32DType, is reached through numpy.dtype and allowed with it).
@@ -44,19 +45,6 @@ def checkpoint_dir(run_dir: str | Path) -> Path:
     return Path(run_dir) / "checkpoints"
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def save_checkpoint(run_dir: str | Path, state: dict[str, Any], keep: int = 3) -> Path:
     missing = [k for k in REQUIRED_KEYS if k not in state]
     if missing:
@@ -64,9 +52,9 @@ def save_checkpoint(run_dir: str | Path, state: dict[str, Any], keep: int = 3) -
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     path = d / f"step_{int(state['step']):08d}.pt"
-    _atomic_save(state, path)
+    atomic_write(path, lambda f: torch.save(state, f))
     last = d / "last.pt"
-    tmp = d / f".tmp-{os.getpid()}-last.pt"
+    tmp = temp_path(last)  # the same scheme, so remove_stale_temps knows a killed swap's leftover
     try:
         os.link(path, tmp)
     except OSError:
@@ -128,8 +116,12 @@ def _process_start_time(pid: int) -> float | None:
         return None
 
 
+def _is_checkpoint_name(name: str) -> bool:
+    return name == "last.pt" or STEP_RE.match(name) is not None
+
+
 def remove_stale_temps(run_dir: str | Path) -> list[tuple[Path, int]]:
-    """Delete the ``.tmp-<pid>-step_*.pt`` / ``.tmp-<pid>-last.pt`` files that killed saves left in this run's
+    """Delete the ``.tmp-<pid>-[<uuid>-]step_*.pt`` / ``...-last.pt`` files that killed saves left in this run's
     checkpoint directory (never elsewhere, never a file a live writer may still be writing). Returns the
     removed paths and their sizes, so the caller can say what it freed."""
     d = checkpoint_dir(run_dir)
@@ -137,14 +129,14 @@ def remove_stale_temps(run_dir: str | Path) -> list[tuple[Path, int]]:
         return []
     removed = []
     for p in sorted(d.iterdir()):
-        m = TEMP_RE.match(p.name)
-        if m is None or p.is_symlink() or not p.is_file():
+        temp = parse_temp_name(p.name)
+        if temp is None or not _is_checkpoint_name(temp[1]) or p.is_symlink() or not p.is_file():
             continue
         try:
             st = p.stat()
         except FileNotFoundError:
             continue  # its writer finished (renamed it) meanwhile
-        if _writer_alive(int(m.group(1)), st.st_mtime):
+        if _writer_alive(temp[0], st.st_mtime):
             continue
         p.unlink(missing_ok=True)
         removed.append((p, st.st_size))

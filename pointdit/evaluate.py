@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from datakit import torch_seed
+from datakit import atomic_write, torch_seed
 from pointdit.batch import to_device
 from pointdit.eval_pictures import best_worst_grid, choose_best_worst
 from pointdit.eval_setup import (  # noqa: F401 - re-exported: the evaluation's public names live here too
@@ -344,9 +344,8 @@ def run_evaluation(cfg: EvalConfig) -> EvalReport:
             flow_cfg = flow_config_from_state(state)
         result = evaluate_benchmark(model, bench, cfg, device, flow_cfg)
         result["fingerprint"] = fp
-        tmp = path.with_name(f".tmp-{path.name}")
-        tmp.write_text(json.dumps(result))
-        tmp.replace(path)
+        data = json.dumps(result).encode()
+        atomic_write(path, lambda f, data=data: f.write(data), fsync=False)  # lost: a rerun recomputes it
         pic = best_worst_picture(model, bench, result, cfg, device, flow_cfg)
         if pic is not None:
             save_png(out / f"{bench.name}_best3_worst3.png", pic)

@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from datakit import check_dataclass, checked
 from pointdit.batch import image_to_float
-from pointdit.fieldcheck import check_dataclass, checked
 from pointdit.flow import FlowConfig, sample
 from pointdit.loading import flow_config_from_state, load_model_from_checkpoint, resolve_device
 

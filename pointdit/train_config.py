@@ -5,7 +5,7 @@ batch / 256 (JiT / the paper's appendix A.3), with a per-iteration linear warm-u
 One epoch is ``data.epoch_size`` samples when set, else the number of samples in the training source; in
 steps it is the stream's ``PointMapStream.steps_per_epoch`` (epoch size // global batch), the one definition.
 
-Every field states its type and allowed values once (``pointdit.fieldcheck``); ``load_config`` and
+Every field states its type and allowed values once (``datakit.fields``, the one field coercer); ``load_config`` and
 ``TrainConfig.validate`` check the whole tree, and the model it describes, before any work starts, so a bad
 value is one line naming the field, the value and what is allowed, never a traceback after the first step.
 """
@@ -19,8 +19,7 @@ from typing import Any
 
 import yaml
 
-from datakit import DEFAULT_TRAIN_PRESET, PRESETS
-from pointdit.fieldcheck import Rule, build, check_dataclass, checked
+from datakit import DEFAULT_TRAIN_PRESET, PRESETS, Rule, build_dataclass, check_dataclass, checked
 from pointdit.flow import FlowConfig
 
 # FlowConfig lives with the flow; its allowed values are stated here, where configs are read.
@@ -103,7 +102,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        cfg = build(cls, d, "", FLOW_RULES)
+        cfg = build_dataclass(cls, d, "", FLOW_RULES)
         cfg.validate()
         return cfg
 

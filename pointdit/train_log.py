@@ -15,6 +15,7 @@ from typing import Any
 
 import torch
 
+from datakit import atomic_write
 from pointdit.distributed import DistInfo, all_reduce_mean, all_reduce_sum_int
 from pointdit.train_config import TrainConfig
 
@@ -39,9 +40,8 @@ def truncate_log(path: Path, step: int) -> int:
         else:
             dropped += 1
     if dropped:
-        tmp = path.with_name(f".tmp-{path.name}")
-        tmp.write_text("".join(f"{line}\n" for line in kept))
-        tmp.replace(path)
+        data = "".join(f"{line}\n" for line in kept).encode()
+        atomic_write(path, lambda f: f.write(data))
     return dropped
 
 

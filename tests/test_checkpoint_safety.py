@@ -178,6 +178,8 @@ def test_remove_stale_temps_only_removes_dead_writers_files(tmp_path: Path) -> N
         files = {
             "dead": d / f".tmp-{_dead_pid()}-step_00000003.pt",
             "dead_last": d / f".tmp-{_dead_pid()}-last.pt",
+            "dead_uuid": d / f".tmp-{_dead_pid()}-0badc0de-step_00000004.pt",  # datakit.temp_path's scheme
+            "live_uuid": d / f".tmp-{live.pid}-0badc0de-last.pt",
             "own": d / f".tmp-{os.getpid()}-step_00000006.pt",
             "live": d / f".tmp-{live.pid}-step_00000009.pt",  # a running writer's file: kept
             "reused": d / f".tmp-{live.pid}-step_00000012.pt",  # older than that process: its PID was reused
@@ -191,12 +193,12 @@ def test_remove_stale_temps_only_removes_dead_writers_files(tmp_path: Path) -> N
         os.utime(files["reused"], (hour_ago, hour_ago))
         removed = ckpt.remove_stale_temps(run)
         assert sorted(p.name for p, _ in removed) == sorted(
-            files[k].name for k in ("dead", "dead_last", "own", "reused")
+            files[k].name for k in ("dead", "dead_last", "dead_uuid", "own", "reused")
         )
         assert all(size == 10 for _, size in removed)
-        for key in ("live", "other_name", "real", "outside"):
+        for key in ("live", "live_uuid", "other_name", "real", "outside"):
             assert files[key].exists(), key
-        for key in ("dead", "dead_last", "own", "reused"):
+        for key in ("dead", "dead_last", "dead_uuid", "own", "reused"):
             assert not files[key].exists(), key
     finally:
         live.kill()

@@ -133,7 +133,7 @@ def test_binary_or_missing_config_file(tmp_path: Path) -> None:
 
 
 def test_rule_mechanism_directly() -> None:
-    from pointdit.fieldcheck import Rule, coerce_value
+    from datakit import Rule, coerce_value
 
     rule = Rule(gt=0, le=1)
     assert coerce_value("0.5", float, rule, "x") == 0.5

@@ -213,8 +213,19 @@ def test_disk_full_is_one_line_and_a_rerun_completes(raw: Path, tmp_path: Path, 
 
 def test_stale_temps_removed_only_under_own_output(tmp_path: Path) -> None:
     out = tmp_path / "o"
-    mine = [out / "shards" / ".tmp-shard_00002-1234abcd.zarr", out / "parts" / ".tmp-99-shard_00002.json"]
-    keep = [out / "shards" / "shard_00002.zarr", out / "shards" / ".tmpfile", tmp_path / ".tmp-shard_x.zarr"]
+    mine = [
+        out / "shards" / ".tmp-shard_00002-1234abcd.zarr",  # earlier versions' names
+        out / "parts" / ".tmp-99-shard_00002.json",
+        out / "shards" / ".tmp-99-0badc0de-shard_00003.zarr",  # datakit.storage's scheme
+        out / "parts" / ".tmp-99-0badc0de-shard_00003.json",
+    ]
+    keep = [
+        out / "shards" / "shard_00002.zarr",
+        out / "shards" / ".tmpfile",
+        out / "parts" / ".tmp-notes.json",  # not a temporary name of this engine
+        tmp_path / ".tmp-shard_x.zarr",
+        tmp_path / ".tmp-99-0badc0de-shard_x.zarr",
+    ]
     for p in mine + keep:
         p.parent.mkdir(parents=True, exist_ok=True)
         p.mkdir() if p.suffix == ".zarr" else p.write_text("x")
@@ -259,22 +270,16 @@ def test_real_full_tmpfs_with_ray(ray_session, raw: Path, tmp_path: Path, capsys
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (
-            ["--option", "depth_scale=-1"],
-            "option depth_scale=-1.0 is not allowed: must be a finite number > 0",
-        ),
-        (
-            ["--option", "depth_scale=nan"],
-            "option depth_scale=nan is not allowed: must be a finite number > 0",
-        ),
-        (["--option", "depth_scale=inf"], "option depth_scale=inf is not allowed"),
+        (["--option", "depth_scale=-1"], "procedural: option depth_scale='-1': expected a number > 0"),
+        (["--option", "depth_scale=nan"], "option depth_scale='nan': expected a number > 0"),
+        (["--option", "depth_scale=inf"], "option depth_scale='inf': expected a number > 0"),
         (["--option", "depth_scale=abc"], "option depth_scale='abc': expected a number"),
-        (["--option", "depth_kind=curved"], "option depth_kind: expected one of ['z', 'ray'], got 'curved'"),
+        (["--option", "depth_kind=curved"], "option depth_kind='curved': expected one of 'z', 'ray'"),
         (["--option", "nope=1"], "unknown option 'nope'"),
-        (["--limit", "-1"], "limit=-1 is not allowed: must be an integer >= 1"),
-        (["--limit", "0"], "limit=0 is not allowed"),
-        (["--shard-size", "0"], "shard_size=0 is not allowed: must be an integer >= 1"),
-        (["--workers", "0"], "workers=0 is not allowed"),
+        (["--limit", "-1"], "limit=-1: expected an integer >= 1 or null"),
+        (["--limit", "0"], "limit=0: expected an integer >= 1"),
+        (["--shard-size", "0"], "shard_size=0: expected an integer >= 1"),
+        (["--workers", "0"], "workers=0: expected an integer >= 1"),
     ],
 )
 def test_bad_values_refused_before_any_work(raw: Path, tmp_path: Path, capsys, extra, message) -> None:
@@ -324,13 +329,11 @@ def test_every_converter_declares_valid_checks_and_refuses_nonsense() -> None:
         for f in dataclasses.fields(cls.Options):
             default = getattr(cls.Options(), f.name)
             if isinstance(default, float) or checks.get(f.name) is POSITIVE:
-                with pytest.raises(ValueError, match=rf"{name}: option {f.name}=nan is not allowed"):
+                with pytest.raises(ValueError, match=rf"^{name}: option {f.name}=nan: expected "):
                     cls("/nonexistent", dataclasses.replace(cls.Options(), **{f.name: math.nan}))
                 tried += 1
             if checks.get(f.name) is POSITIVE:
-                with pytest.raises(
-                    ValueError, match=rf"{f.name}=-1.0 is not allowed: must be a finite number > 0"
-                ):
+                with pytest.raises(ValueError, match=rf"option {f.name}=-1.0: expected a number > 0"):
                     cls("/nonexistent", dataclasses.replace(cls.Options(), **{f.name: -1.0}))
     assert tried > 40
 
@@ -357,13 +360,13 @@ def test_check_semantics() -> None:
     bad = [
         (
             Opts(min_depth=6.0, max_depth=5.0),
-            "min_depth=6.0 is not allowed: must be a finite number >= 0, below",
+            "toy: option min_depth=6.0: expected a number >= 0 below max_depth (= 5.0)",
         ),
-        (Opts(crop=(1, 2, 3)), "crop=(1, 2, 3) is not allowed: must have 2 values, got 3"),
-        (Opts(crop=(1, -2)), "crop=(1, -2) is not allowed"),
-        (Opts(far=0.0), "far=0.0 is not allowed"),
-        (Opts(n="3"), "n='3' is not allowed: expected an integer, got str"),
-        (Opts(max_depth=math.nan), "max_depth=nan"),
+        (Opts(crop=(1, 2, 3)), "crop=(1, 2, 3): expected a list of 2 integers, each >= 0"),
+        (Opts(crop=(1, -2)), "crop=(1, -2): expected a list of 2 integers, each >= 0"),
+        (Opts(far=0.0), "far=0.0: expected a number > 0 or null"),
+        (Opts(n="3"), "n='3': expected an integer"),
+        (Opts(max_depth=math.nan), "max_depth=nan: expected a number > 0 or inf"),
     ]
     for opts, msg in bad:
         with pytest.raises(ValueError, match=msg.replace("(", r"\(").replace(")", r"\)")):

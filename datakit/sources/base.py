@@ -9,13 +9,13 @@ that reads like the dataset's own documentation.
 from __future__ import annotations
 
 import dataclasses
-import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, get_type_hints
+from typing import Any, ClassVar
 
+from datakit.fields import Rule, check_fields, parse_fields
 from datakit.schema import Sample
 
 
@@ -133,65 +133,19 @@ class Source(ABC):
         return dataclasses.asdict(self.options)
 
 
-# -- option values: parsing and declarative checks --------------------------------------------------------------
-@dataclass(frozen=True)
-class Check:
-    """What values an option may take, stated once beside the options (``checks = {"depth_scale": POSITIVE}``
-    in an Options dataclass; an unannotated class attribute, so not a field). Numbers only; a tuple option is
-    checked element by element; ``None`` (an Optional option switched off) always passes.
-
-    Without a check, every float option still refuses NaN (no option means anything with NaN).
-    """
-
-    gt: float | None = None
-    ge: float | None = None
-    lt: float | None = None
-    le: float | None = None
-    finite: bool = True  # refuse +-inf (set False where inf means "no bound", e.g. max_depth)
-    below: str | None = None  # must be < this other option's value (e.g. min_depth below max_depth)
-    lengths: tuple[int, ...] | None = None  # allowed tuple lengths
-
-    def describe(self) -> str:
-        parts = [
-            f"{op} {v:g}"
-            for op, v in ((">", self.gt), (">=", self.ge), ("<", self.lt), ("<=", self.le))
-            if v is not None
-        ]
-        num = ("a finite number" if self.finite else "a number (inf allowed)") + (
-            " " + " and ".join(parts) if parts else ""
-        )
-        return num + (f", below {self.below}" if self.below else "")
-
-    def problem(self, value: Any, options: Any) -> str | None:
-        if value is None:
-            return None
-        if isinstance(value, tuple):
-            if self.lengths is not None and len(value) not in self.lengths:
-                return f"must have {' or '.join(map(str, self.lengths))} values, got {len(value)}"
-            return next((p for p in (self.problem(v, options) for v in value) if p), None)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            return None  # the type check reports non-numbers
-        v = float(value)
-        bad = math.isnan(v) or (self.finite and math.isinf(v))
-        bad = (
-            bad
-            or (self.gt is not None and not v > self.gt)
-            or (self.ge is not None and not v >= self.ge)
-            or (self.lt is not None and not v < self.lt)
-            or (self.le is not None and not v <= self.le)
-        )
-        if not bad and self.below is not None:
-            other = getattr(options, self.below, None)
-            if isinstance(other, int | float) and not math.isnan(other) and not v < other:
-                return f"must be {self.describe()} (= {other!r})"
-        return f"must be {self.describe()}" if bad else None
-
+# -- option values: parsed and checked by the one field coercer (datakit.fields) ---------------------------------
+# What values an option may take is stated once beside the options, in an unannotated class attribute (so not a
+# field): ``checks = {"depth_scale": POSITIVE, "min_depth": Check(ge=0, below="max_depth")}``. A tuple option is
+# checked element by element (``lengths`` = allowed lengths); ``None`` (an Optional option switched off) always
+# passes. Without a check, a float option still refuses NaN (no option means anything with NaN) and allows inf.
+Check = Rule  # the converters' word for a Rule in their ``checks`` table
 
 FINITE = Check()  # a principal point or any other real number
 POSITIVE = Check(gt=0)  # a scale, focal length, baseline, ...
 NON_NEGATIVE = Check(ge=0)  # a lower depth bound, an epsilon, an index
 POSITIVE_OR_INF = Check(gt=0, finite=False)  # an upper depth bound where inf means "none"
 COUNT = Check(ge=1)  # a stride, a search depth, an iteration count
+_NOT_NAN = Check(finite=False)  # an option without a check
 
 
 def validate_options(options: Any, source: str = "") -> None:
@@ -200,22 +154,7 @@ def validate_options(options: Any, source: str = "") -> None:
     if not dataclasses.is_dataclass(options):
         return
     where = f"{source}: " if source else ""
-    try:
-        hints = get_type_hints(type(options))
-    except Exception:  # noqa: BLE001 - unresolvable annotations: skip the type check, keep the value checks
-        hints = {}
-    checks: Mapping[str, Check] = getattr(type(options), "checks", {}) or {}
-    for f in dataclasses.fields(options):
-        value = getattr(options, f.name)
-        problem = _type_problem(value, hints.get(f.name))
-        if problem is None:
-            check = checks.get(f.name) or f.metadata.get("check") or _NOT_NAN
-            problem = check.problem(value, options)
-        if problem:
-            raise ValueError(f"{where}option {f.name}={value!r} is not allowed: {problem}")
-    for name in checks:
-        if name not in {f.name for f in dataclasses.fields(options)}:
-            raise TypeError(f"{type(options).__name__}.checks names {name!r}, which is not an option")
+    check_fields(options, f"{where}option ", default=_NOT_NAN)
     hook = getattr(options, "validate", None)
     if callable(hook):
         try:
@@ -224,85 +163,9 @@ def validate_options(options: Any, source: str = "") -> None:
             raise ValueError(f"{where}{exc}") from None
 
 
-_NOT_NAN = Check(finite=False)
-
-
-def _type_problem(value: Any, typ: Any) -> str | None:
-    """A short reason when ``value`` does not have the option's declared type (None when it does or unknown)."""
-    if typ is None:
-        return None
-    args = getattr(typ, "__args__", ())
-    if type(None) in args:
-        if value is None:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return _type_problem(value, inner[0]) if len(inner) == 1 else None
-    if typ is float:
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        return None if ok else f"expected a number, got {type(value).__name__}"
-    if typ is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-        return None if ok else f"expected an integer, got {type(value).__name__}"
-    if typ is bool:
-        return None if isinstance(value, bool) else f"expected true or false, got {type(value).__name__}"
-    if typ is str:
-        return None if isinstance(value, str) else f"expected a string, got {type(value).__name__}"
-    if args and all(isinstance(a, str) for a in args):  # Literal[...]
-        return None if value in args else f"expected one of {list(args)}"
-    if typ is tuple or getattr(typ, "__origin__", None) is tuple:
-        if not isinstance(value, tuple):
-            return f"expected a tuple, got {type(value).__name__}"
-        elem = args[0] if args else None
-        return (
-            next((p for p in (_type_problem(v, elem) for v in value) if p), None) if elem is not ... else None
-        )
-    return None
-
-
 def parse_options(options_cls: type, pairs: Mapping[str, str]) -> Any:
-    """Build an options dataclass from ``key=value`` strings, converting each value to the field's type."""
+    """Build an options dataclass from ``key=value`` strings (``--option``): each value is converted to the
+    field's type and checked against its check (``option depth_scale='-1': expected a number > 0``)."""
     if not pairs:
         return options_cls()
-    hints = get_type_hints(options_cls)
-    fields = {f.name: f for f in dataclasses.fields(options_cls)}
-    kwargs: dict[str, Any] = {}
-    for key, raw in pairs.items():
-        if key not in fields:
-            raise ValueError(f"unknown option {key!r}; known: {sorted(fields)}")
-        kwargs[key] = _coerce(raw, hints.get(key, str), key)
-    return options_cls(**kwargs)
-
-
-def _coerce(raw: str, typ: Any, key: str) -> Any:
-    text = str(raw)
-    if typ is bool or typ == "bool":
-        if text.lower() in ("1", "true", "yes", "on"):
-            return True
-        if text.lower() in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"option {key}={raw!r}: expected a boolean (true/false, yes/no, 1/0)")
-    if typ is int:
-        try:
-            return int(text)
-        except ValueError:
-            raise ValueError(f"option {key}={raw!r}: expected an integer (e.g. 3)") from None
-    if typ is float:
-        try:
-            return float(text)
-        except ValueError:
-            raise ValueError(f"option {key}={raw!r}: expected a number (e.g. 0.001, 1e-3 or inf)") from None
-    args = getattr(typ, "__args__", ())
-    if type(None) in args:  # Optional[X]
-        if text.lower() in ("none", "null", ""):
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return _coerce(text, inner[0], key) if inner else text
-    if args and all(isinstance(a, str) for a in args):  # Literal[...]
-        if text not in args:
-            raise ValueError(f"option {key}: expected one of {list(args)}, got {raw!r}")
-        return text
-    if typ is tuple or getattr(typ, "__origin__", None) is tuple:
-        parts = [p for p in text.split(",") if p]
-        elem = args[0] if args else str
-        return tuple(_coerce(p, elem, key) for p in parts)
-    return text
+    return parse_fields(options_cls, pairs, noun="option", default=_NOT_NAN)
