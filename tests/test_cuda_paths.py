@@ -7,6 +7,7 @@ CPU bf16 matmuls are slow); adding "cpu" runs their CUDA branch, the same lines,
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from pathlib import Path
 
@@ -113,16 +114,26 @@ def runs(data):
     return {"fp32": fp32, "bf16": bf16}
 
 
+def _logged(seen: dict, key: str) -> list[float]:
+    rows = (seen["result"].run_dir / "log.jsonl").read_text().splitlines()
+    return [json.loads(row)[key] for row in rows]
+
+
 def test_bf16_autocast_training_is_finite_and_close_to_fp32(runs) -> None:
-    """Same seed, same batches, same noise: only the arithmetic differs. bf16 keeps 8 significant bits (relative
-    rounding 2^-9 = 0.2 % per value); through a 4+4-block network the first loss (identical weights) agrees
-    within 2 %. Later losses see weights updated by bf16 gradients, so they may drift further: 10 %."""
+    """Same seed, batches and noise: only the arithmetic differs. The first loss is exactly equal (the head is
+    zero-initialised, so x_hat = 0 in any precision); the gradients are not: bf16 keeps 8 significant bits
+    (2^-9 = 0.2 % relative rounding per value), and a norm over ~3M gradient entries averages that down, so
+    the logged grad norms agree within 1 % (measured: 2e-4) and the later losses, after updates of lr ~8e-5
+    from those gradients, within 0.1 % (measured: 7e-6). Equal grad norms would mean autocast never ran."""
     a, b = runs["fp32"]["result"].losses, runs["bf16"]["result"].losses
     assert len(a) == len(b) == STEPS
     assert all(torch.isfinite(torch.tensor(b)))
-    assert b[0] == pytest.approx(a[0], rel=0.02)
-    assert b == pytest.approx(a, rel=0.10)
-    assert a != b  # autocast really changed the arithmetic (the patch reached the trainer's branch)
+    assert b[0] == a[0]
+    assert b == pytest.approx(a, rel=1e-3)
+    ga, gb = _logged(runs["fp32"], "grad_norm"), _logged(runs["bf16"], "grad_norm")
+    assert len(gb) == STEPS and all(torch.isfinite(torch.tensor(gb))) and min(gb) > 0
+    assert gb == pytest.approx(ga, rel=0.01)
+    assert ga != gb  # autocast really changed the arithmetic (the patch reached the trainer's branch)
     # bf16 where it is meant: the trunk's matmuls and the frozen encoder's blocks; fp32 without autocast
     assert set(runs["bf16"]["dtypes"]) == {("trunk", torch.bfloat16), ("encoder", torch.bfloat16)}
     assert set(runs["fp32"]["dtypes"]) == {("trunk", torch.float32), ("encoder", torch.float32)}
@@ -143,9 +154,9 @@ def test_trainer_widens_the_loader_batch_on_the_device(runs) -> None:
 
 def test_bf16_eval_metrics_close_to_fp32(data, runs, monkeypatch) -> None:
     """The evaluator's CUDA branch (autocast around the sampler, metrics in float64) on the CPU. Predictions
-    differ by bf16 rounding (~0.2-1 % of a point's norm after 4+4 blocks); the aligned relative error then
-    moves by well under 0.01 (1 point x 100) and delta1 by at most the pixels lying that close to its 1.25
-    threshold: 0.05."""
+    differ by bf16 rounding (0.2 % relative per value); Rel, a mean over ~1000 pixels, moves by ~1e-4
+    (allowed 2e-3); delta1 and BF1 count thresholded pixels, each flip 1/1024 of a 32x32 map: allowed 0.01
+    (10 pixels; measured: at most 1)."""
     from pointdit.evaluate import Benchmark, EvalConfig, evaluate_benchmark
     from pointdit.loading import load_model_from_checkpoint
 
@@ -167,9 +178,9 @@ def test_bf16_eval_metrics_close_to_fp32(data, runs, monkeypatch) -> None:
     for a, b in zip(fp32, bf16):
         ma, mb = a["zeros-1step"], b["zeros-1step"]
         for key in ("rel_p", "rel_d"):
-            assert torch.isfinite(torch.tensor(mb[key])) and mb[key] == pytest.approx(ma[key], abs=0.01)
+            assert torch.isfinite(torch.tensor(mb[key])) and mb[key] == pytest.approx(ma[key], abs=2e-3)
         for key in ("delta1_p", "delta1_d", "bf1"):
-            assert mb[key] == pytest.approx(ma[key], abs=0.05)
+            assert mb[key] == pytest.approx(ma[key], abs=0.01)
         differ |= ma != mb
     assert differ  # bf16 really ran
 
