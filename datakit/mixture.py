@@ -26,7 +26,6 @@ steps with the same number (``epoch_size_of``).
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import sys
@@ -39,6 +38,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from datakit.fields import FieldError, Rule, check_value
 from datakit.manifest import (
     MANIFEST_FILE,
     StoreFile,
@@ -98,6 +98,40 @@ def _fail(path: str, where: str, msg: str) -> None:
     raise SpecError(f"{path}: {where}: {msg}")
 
 
+_NAME_RULE = "a name of letters, digits, '_', '-', '.'"
+# (type, rule) of each key, checked by the one field coercer (datakit.fields), strictly: a YAML value must
+# already be of the type (an integer is a number); the spec is data, not a string to parse.
+_SPEC_FIELDS: dict[str, tuple[Any, Rule | None]] = {
+    "name": (str, None),
+    "weighting": (str, Rule(choices=WEIGHTINGS)),
+    "resolution": (int | None, Rule(gt=0)),
+    "epoch_size": (int | None, Rule(gt=0)),
+    "description": (str, None),
+    "weight_meaning": (str, None),
+}
+_DATASET_FIELDS: dict[str, tuple[Any, Rule | None]] = {
+    "name": (str, None),
+    "paper_samples": (int | None, Rule(ge=0)),
+    "dir": (str | None, None),
+    "domain": (str, None),
+    "note": (str, None),
+}
+
+
+def _check(path: str, where: str, entry: dict, table: dict[str, tuple[Any, Rule | None]]) -> None:
+    """Every key of ``entry`` against its type and rule; a refusal names the file, the entry and the key."""
+    for key, (typ, rule) in table.items():
+        if key not in entry:
+            continue
+        label, value = (f"{where}.{key}" if where else key), entry[key]
+        try:
+            if key == "name" and not (isinstance(value, str) and _NAME.match(value)):
+                raise FieldError(label, value, _NAME_RULE)
+            check_value(value, typ, rule, label)
+        except FieldError as exc:
+            raise SpecError(f"{path}: {exc}") from None
+
+
 def parse_spec(data: Any, path: str = "<spec>") -> MixtureSpec:
     """Validate a loaded YAML document and build the typed spec; every error names the file and the entry."""
     if not isinstance(data, dict):
@@ -105,25 +139,10 @@ def parse_spec(data: Any, path: str = "<spec>") -> MixtureSpec:
     unknown = set(data) - _SPEC_KEYS
     if unknown:
         _fail(path, "top level", f"unknown keys {sorted(unknown)}; allowed: {sorted(_SPEC_KEYS)}")
-    name = data.get("name")
-    if not isinstance(name, str) or not _NAME.match(name):
-        _fail(path, "name", f"expected a name of letters, digits, '_', '-', '.', got {name!r}")
+    _check(path, "", {"name": None, **data}, _SPEC_FIELDS)
+    name = data["name"]
     weighting = data.get("weighting", "explicit")
-    if weighting not in WEIGHTINGS:
-        _fail(path, "weighting", f"expected one of {WEIGHTINGS}, got {weighting!r}")
-    resolution = data.get("resolution")
-    if resolution is not None and (
-        not isinstance(resolution, int) or isinstance(resolution, bool) or resolution <= 0
-    ):
-        _fail(path, "resolution", f"expected a positive integer, got {resolution!r}")
-    epoch_size = data.get("epoch_size")
-    if epoch_size is not None and (
-        not isinstance(epoch_size, int) or isinstance(epoch_size, bool) or epoch_size <= 0
-    ):
-        _fail(path, "epoch_size", f"expected a positive integer or null, got {epoch_size!r}")
-    for key in ("description", "weight_meaning"):
-        if key in data and not isinstance(data[key], str):
-            _fail(path, key, f"expected a string, got {type(data[key]).__name__}")
+    resolution, epoch_size = data.get("resolution"), data.get("epoch_size")
     entries = data.get("datasets")
     if not isinstance(entries, list) or not entries:
         _fail(path, "datasets", "expected a non-empty list of datasets")
@@ -136,29 +155,23 @@ def parse_spec(data: Any, path: str = "<spec>") -> MixtureSpec:
         unknown = set(e) - _DATASET_KEYS
         if unknown:
             _fail(path, where, f"unknown keys {sorted(unknown)}; allowed: {sorted(_DATASET_KEYS)}")
-        dname = e.get("name")
-        if not isinstance(dname, str) or not _NAME.match(dname):
-            _fail(path, where, f"name must be letters, digits, '_', '-', '.', got {dname!r}")
+        _check(path, where, {"name": None, **e}, {"name": _DATASET_FIELDS["name"]})
+        dname = e["name"]
         where = f"datasets[{i}] ({dname})"
         if dname in seen:
             _fail(path, where, "listed twice")
         seen.add(dname)
         w = e.get("weight")
         if weighting == "explicit":
-            if isinstance(w, bool) or not isinstance(w, int | float) or not math.isfinite(w) or w <= 0:
-                _fail(path, where, f"weight must be a positive number, got {w!r}")
+            _check(path, where, {"weight": w}, {"weight": (float, Rule(gt=0))})
             w = float(w)
         elif w is not None:
             _fail(path, where, "a proportional mixture takes no weights (w_d = N_d / sum N)")
+        _check(path, where, e, {k: v for k, v in _DATASET_FIELDS.items() if k != "name"})
         ps = e.get("paper_samples")
-        if ps is not None and (isinstance(ps, bool) or not isinstance(ps, int) or ps < 0):
-            _fail(path, where, f"paper_samples must be a non-negative integer, got {ps!r}")
         d = e.get("dir")
-        if d is not None and (not isinstance(d, str) or not d or d.startswith("/") or ".." in Path(d).parts):
-            _fail(path, where, f"dir must be a relative path under --root, got {d!r}")
-        for key in ("domain", "note"):
-            if key in e and not isinstance(e[key], str):
-                _fail(path, where, f"{key} must be a string")
+        if d is not None and (not d or d.startswith("/") or ".." in Path(d).parts):
+            _fail(path, where, f"dir={d!r}: expected a relative path under --root")
         datasets.append(DatasetSpec(dname, w, ps, e.get("domain", ""), d, e.get("note", "")))
     if weighting == "explicit":
         total = sum(d.weight for d in datasets)

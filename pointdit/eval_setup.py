@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from datakit import check_dataclass, checked
+
 RESULT_VERSION = 2
 METRIC_KEYS = ("rel_p", "delta1_p", "rel_d", "delta1_d")
 ALL_METRICS = METRIC_KEYS + ("bf1",)
@@ -41,38 +43,30 @@ class EvalConfig:
     mixture: str = "manifests/eval.yaml"  # eval spec YAML, mixture parquet, or one benchmark's manifest/dir
     root: str | None = None  # folder with one converted dataset per benchmark name (for a YAML spec)
     resolution: int = 512
-    steps: tuple[int, ...] = (1,)
-    init: str = "zeros"  # zeros | noise
+    steps: tuple[int, ...] = checked((1,), ge=1)
+    init: str = checked("zeros", choices=("zeros", "noise"))
     seeds: tuple[int, ...] = (0,)  # noise seeds (ignored for zeros)
     out: str = "report"
-    limit: int | None = None  # first N samples per benchmark
+    limit: int | None = checked(None, ge=1)  # first N samples per benchmark
     device: str = "auto"
-    batch_size: int = 4
+    batch_size: int = checked(4, ge=1)
     use_ema: bool = True
     progress: bool = True
     encoder_weights: str | None = None
     baseline: bool = False  # also score the trivial fronto-parallel plane (see plane_baseline)
     bf1_everywhere: bool = False  # BF1 on every benchmark, not only those whose data has the bf1 flag
-    precision: str = "bf16"  # bf16 autocast on CUDA | fp32; the CPU always runs fp32
+    precision: str = checked("bf16", choices=("bf16", "fp32"))  # bf16 autocast on CUDA; the CPU runs fp32
     # None (default, MoGe's protocol): score every GT-valid pixel. A number: also drop the pixels whose predicted
     # normalised point has a norm above it (2.9 = predict's sky filter), counted per sample as "filtered_px".
-    max_norm: float | None = None
+    max_norm: float | None = checked(None, gt=0, finite=False)  # inf: filter nothing
 
     def validate(self) -> None:
-        if self.init not in ("zeros", "noise"):
-            raise ValueError(f"init must be 'zeros' or 'noise', got {self.init!r}")
-        if not self.steps or any(int(k) < 1 for k in self.steps):
-            raise ValueError(f"steps must be integers >= 1, got {self.steps}")
+        """Every field's type and rule (``datakit.fields``), then what no single field can say."""
+        check_dataclass(self)
+        if not self.steps:
+            raise ValueError(f"steps={self.steps!r}: expected at least one number of steps")
         if self.init == "noise" and not self.seeds:
-            raise ValueError("init 'noise' needs at least one seed")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
-        if self.precision not in ("bf16", "fp32"):
-            raise ValueError(f"precision must be 'bf16' or 'fp32', got {self.precision!r}")
-        if self.limit is not None and self.limit < 1:
-            raise ValueError(f"limit must be >= 1 or None, got {self.limit}")
-        if self.max_norm is not None and not self.max_norm > 0:
-            raise ValueError(f"max_norm must be > 0 or None, got {self.max_norm}")
+            raise ValueError(f"seeds={self.seeds!r}: expected at least one seed for init 'noise'")
 
     def settings(self) -> list[Setting]:
         seeds = tuple(dict.fromkeys(int(s) for s in self.seeds)) if self.init == "noise" else (0,)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -492,9 +493,20 @@ def test_settings_and_config_validation():
     assert names[-1] == "baseline-plane"
     assert [s.name for s in EvalConfig(checkpoint="x", seeds=(4, 5)).settings()] == ["zeros-1step"]
     assert Setting("zeros", 3, 0).label == "zeros, 3 steps"
-    for bad in (dict(init="ones"), dict(steps=(0,)), dict(batch_size=0), dict(precision="fp8")):
-        with pytest.raises(ValueError):
+    for bad, message in (
+        (dict(init="ones"), "init='ones': expected one of 'zeros', 'noise'"),
+        (dict(steps=(0,)), "steps=(0,): expected a list of integers, each >= 1"),
+        (dict(steps=()), "steps=(): expected at least one"),
+        (dict(init="noise", seeds=()), "seeds=(): expected at least one seed"),
+        (dict(batch_size=0), "batch_size=0: expected an integer >= 1"),
+        (dict(precision="fp8"), "precision='fp8': expected one of 'bf16', 'fp32'"),
+        (dict(limit=0), "limit=0: expected an integer >= 1 or null"),
+        (dict(max_norm=0.0), "max_norm=0.0: expected a number > 0 or inf or null"),
+        (dict(max_norm=float("nan")), "max_norm=nan: expected a number > 0"),
+    ):
+        with pytest.raises(ValueError, match=f"^{re.escape(message)}"):
             EvalConfig(checkpoint="x", **bad).validate()
+    EvalConfig(checkpoint="x", max_norm=float("inf"), limit=2).validate()  # inf filters nothing, as before
 
 
 # ------------------------------------------------------------------------------------------------ loading

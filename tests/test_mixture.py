@@ -70,20 +70,37 @@ def test_shipped_specs_match_the_paper() -> None:
         ({"name": "m", "datasets": [{"name": "a", "weight": 1.0, "wieght": 2}]}, "unknown keys"),
         (
             {"name": "m", "datasets": [{"name": "a", "weight": -1.0}, {"name": "b", "weight": 2.0}]},
-            "positive",
+            r"datasets\[0\] \(a\)\.weight=-1\.0: expected a number > 0",
         ),
         (
             {"name": "m", "datasets": [{"name": "a", "weight": 0.5}, {"name": "a", "weight": 0.5}]},
             "listed twice",
         ),
-        ({"name": "m", "datasets": [{"name": "a"}]}, "weight must be"),
+        ({"name": "m", "datasets": [{"name": "a"}]}, r"weight=None: expected a number > 0"),
         (
             {"name": "m", "weighting": "proportional", "datasets": [{"name": "a", "weight": 1.0}]},
             "takes no weights",
         ),
         ({"name": "m", "datasets": []}, "non-empty"),
-        ({"name": "m", "epoch_size": -3, "datasets": [{"name": "a", "weight": 1.0}]}, "epoch_size"),
-        ({"name": "m", "datasets": [{"name": "a", "weight": 1.0, "dir": "../x"}]}, "relative path"),
+        ({"name": "m", "datasets": [{"name": "a", "weight": True}]}, r"weight=True: expected a number > 0"),
+        (
+            {"name": "m", "resolution": "64", "datasets": [{"name": "a", "weight": 1.0}]},
+            r"resolution='64': expected an integer > 0 or null",  # YAML values are not parsed from text
+        ),
+        (
+            {"name": "m", "datasets": [{"name": "a", "weight": 1.0, "paper_samples": -1}]},
+            r"datasets\[0\] \(a\)\.paper_samples=-1: expected an integer >= 0 or null",
+        ),
+        ({"name": "a b", "datasets": [{"name": "a", "weight": 1.0}]}, "name='a b': expected a name of letters"),
+        ({"name": "m", "weighting": "uniform", "datasets": []}, "weighting='uniform': expected one of"),
+        (
+            {"name": "m", "epoch_size": -3, "datasets": [{"name": "a", "weight": 1.0}]},
+            r"epoch_size=-3: expected an integer > 0 or null",
+        ),
+        (
+            {"name": "m", "datasets": [{"name": "a", "weight": 1.0, "dir": "../x"}]},
+            "dir='../x': expected a relative path",
+        ),
     ],
 )
 def test_spec_validation_names_file_and_entry(doc: dict, message: str) -> None:
