@@ -320,21 +320,31 @@ def trainer_read_counter() -> Iterator[HostReadCounter]:
 
 
 @contextmanager
-def cuda_sync_counter() -> Iterator[list[str]]:
-    """On CUDA: the synchronising calls made inside the block (``set_sync_debug_mode("warn")``); else nothing."""
-    found: list[str] = []
+def cuda_sync_counter(step_of: Callable[[], int] = lambda: 0) -> Iterator[list[tuple[int, str]]]:
+    """On CUDA: (step, message) of each synchronising call made inside the block (``set_sync_debug_mode("warn")``
+    turns each into a warning; ``step_of`` says which step it fell in); nothing without CUDA."""
+    found: list[tuple[int, str]] = []
     if not torch.cuda.is_available():
         yield found
         return
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings():
         warnings.simplefilter("always")
+        shown = warnings.showwarning
+
+        def record(message, category, filename, lineno, file=None, line=None) -> None:
+            text = str(message)
+            if "synchroniz" in text.lower():
+                found.append((step_of(), f"{text.splitlines()[0][:80]} at {Path(filename).name}:{lineno}"))
+            else:
+                shown(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = record
         torch.cuda.set_sync_debug_mode("warn")
         try:
             yield found
         finally:
-            torch.cuda.synchronize()
             torch.cuda.set_sync_debug_mode("default")
-    found.extend(str(w.message).splitlines()[0] for w in caught if "synchroniz" in str(w.message).lower())
+            torch.cuda.synchronize()
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -438,14 +448,16 @@ def time_steps(
 ) -> tuple[int, float]:
     """(steps, seconds) of at least ``min_steps`` synchronised steps, more while under ``max_s``."""
     _sync(dev)
-    t0, n = time.perf_counter(), 0
-    while n < min_steps or (time.perf_counter() - t0 < max_s and n < 50):
-        step(batch)
-        n += 1
-        if n >= min_steps:
-            _sync(dev)
-    _sync(dev)
-    return n, time.perf_counter() - t0
+    t0, n, chunk = time.perf_counter(), 0, min_steps
+    while True:  # synchronised only between chunks: inside one the host queues steps ahead, as in training
+        for _ in range(chunk):
+            step(batch)
+        n += chunk
+        _sync(dev)
+        elapsed = time.perf_counter() - t0
+        if elapsed >= max_s or n >= 50:
+            return n, elapsed
+        chunk = max(1, min(50 - n, int(n * (max_s - elapsed) / elapsed)))
 
 
 def bench_train(
@@ -512,27 +524,27 @@ def bench_train(
             step_ms=round(dt / n * 1e3, 2),
             samples_per_s=round(sps, 2),
             train_flops_per_sample=flops,
-            tflops=round(tf, 3),
-            mfu=None if args.peak is None else round(mfu(tf, args.peak), 4),
+            tflops=float(f"{tf:.4g}"),
+            mfu=None if args.peak is None else float(f"{mfu(tf, args.peak):.4g}"),
             peak_mem_gib=round(torch.cuda.max_memory_allocated(dev) / 2**30, 2)
             if dev.type == "cuda"
             else None,
             setup_s=round(time.perf_counter() - t_setup - dt, 1),
         )
+        counter = HostReadCounter()
+        # Adam's "step" counts stay on the host under CUDA too (not capturable, not fused): not tracked
+        counter.track(model, hb, [v for st in step.opt.state.values() for k, v in st.items() if k != "step"])
         with cuda_sync_counter() as syncs:
-            counter = HostReadCounter()
-            # Adam's "step" counts stay on the host under CUDA too (not capturable, not fused): not tracked
-            counter.track(
-                model, hb, [v for st in step.opt.state.values() for k, v in st.items() if k != "step"]
-            )
-            with counter:
-                for k in range(2):
-                    counter.step = k
+            for _ in range(2):
+                if compile:  # a dispatch mode around a compiled graph would recompile it: syncs only
                     step(hb)
-        row["host_reads_per_step"] = len(counter.reads) / 2
+                    continue
+                with counter:
+                    step(hb)
+        row["host_reads_per_step"] = None if compile else len(counter.reads) / 2
         row["cuda_syncs_per_step"] = len(syncs) / 2 if dev.type == "cuda" else None
         if counter.reads or syncs:
-            row["host_read_sites"] = sorted({w for _, _, w in counter.reads} | set(syncs))[:8]
+            row["host_read_sites"] = sorted({w for _, _, w in counter.reads} | {m for _, m in syncs})[:8]
         return row
     finally:
         step.close()
@@ -732,14 +744,17 @@ def data_path_child(
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         # uninterrupted, with host reads counted per step (the counter slows it: not timed)
-        with cuda_sync_counter() as syncs, trainer_read_counter() as counter:
+        with trainer_read_counter() as counter, cuda_sync_counter(lambda: counter.step) as syncs:
             train_mod.train(cfg(work / "full", steps))
         log_steps = {half, steps}
         per_step = Counter(s for s, _, _ in counter.reads)
         result["host_reads_at_non_log_steps"] = sum(v for s, v in per_step.items() if s not in log_steps)
         result["host_reads_at_log_steps"] = sum(v for s, v in per_step.items() if s in log_steps)
         result["host_read_sites"] = sorted({w for _, _, w in counter.reads})[:10]
-        result["cuda_syncs_whole_run"] = len(syncs) if torch.cuda.is_available() else None
+        if torch.cuda.is_available():
+            result["cuda_syncs_at_non_log_steps"] = sum(1 for s, _ in syncs if s not in log_steps)
+            result["cuda_syncs_at_log_steps"] = sum(1 for s, _ in syncs if s in log_steps)
+            result["cuda_sync_sites"] = sorted({m for _, m in syncs})[:10]
         t0 = time.perf_counter()
         train_mod.train(cfg(work / "half", half))
         t1 = time.perf_counter()
