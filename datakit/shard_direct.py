@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from datakit.shard_codecs import IMAGE_CODEC, POINTMAP_CODEC, decode_image, decode_points
+from datakit.shard_codecs import IMAGE_CODEC, POINTMAP_CODEC, decode_image, decode_points, zstd_decode_into
 from datakit.storage import Store, StoreError, open_store
 
 
@@ -123,18 +123,12 @@ class DirectArray:
                 return decode_points(buf, self.shape[1:], self.dtype)
             if self.kind == "image":
                 return decode_image(buf, self.shape[1:])
-            from numcodecs import Zstd
-
-            arr = np.frombuffer(Zstd().decode(buf), self.dtype)
+            # straight into the sample's array: no intermediate bytes, and the frame's size is checked
+            return zstd_decode_into(buf, np.empty(self.shape[1:], self.dtype), "zstd")
         except Exception as exc:  # noqa: BLE001 - any decoder's error: a damaged chunk
             raise ShardCorruptError(
                 f"{self.path}: chunk {k} does not decode: {type(exc).__name__}: {exc}"
             ) from exc
-        if arr.size != int(np.prod(self.shape[1:])):
-            raise ShardCorruptError(
-                f"{self.path}: chunk {k} decodes to {arr.size} values, expected {self.shape[1:]}"
-            )
-        return arr.reshape(self.shape[1:])
 
     def close(self) -> None:
         close_key = getattr(self.store, "close_key", None)

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from datakit.schema import Sample
-from datakit.shard_codecs import ImageCodecSpec, zarr_codecs
+from datakit.shard_codecs import ImageCodecSpec, all_finite, zarr_codecs
 from datakit.shard_direct import DirectArray, ShardCorruptError, _NotDirect
 from datakit.storage import Store, StoreError, atomic_dir, check_key, is_url, open_store
 
@@ -342,13 +342,7 @@ class ShardReader:
 
     def _checked(self, shard: str, group: str, index: int, arrs: tuple) -> tuple:
         points = arrs[1]
-        if (
-            points.dtype == np.float16
-        ):  # exponent bits all ones = inf or NaN; 4x faster than isfinite on float16
-            finite = bool(((points.view(np.uint16) & 0x7C00) != 0x7C00).all())
-        else:
-            finite = bool(np.isfinite(points).all())
-        if not finite:
+        if not all_finite(points):
             bad = int((~np.isfinite(points)).any(axis=-1).sum())
             raise ShardCorruptError(
                 f"{self._url(shard)}[{group}][{index}]: {bad} points decode to non-finite values (damaged shard)"
