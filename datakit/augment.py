@@ -296,7 +296,9 @@ def adjust_brightness(img: np.ndarray, factor: float) -> np.ndarray:
 def adjust_contrast(img: np.ndarray, factor: float) -> np.ndarray:
     """Blend with the mean grey level: ``clip(rint(x * factor + (1 - factor) * mean))`` per value (a LUT: cv2's
     addWeighted rounds the sum differently in about 1 value in 300)."""
-    mean = cv2.sumElems(_gray(img))[0] / (img.shape[0] * img.shape[1])  # exact integer sum / n, as numpy's mean
+    mean = cv2.sumElems(_gray(img))[0] / (
+        img.shape[0] * img.shape[1]
+    )  # exact integer sum / n, as numpy's mean
     return _lut(img, _RAMP * factor + (1.0 - factor) * mean)
 
 

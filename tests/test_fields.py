@@ -32,7 +32,9 @@ def test_three_entry_points_one_type_one_rule() -> None:
     assert coerce_value("3", int, rule, "n") == 3 == coerce_value(3.0, int, rule, "n")  # YAML values
     check_value(3, int, rule, "n")  # built in code: checked, never converted
     assert _refusal(check_value, "3", int, rule, "n") == "n='3': expected an integer >= 1"
-    assert _refusal(check_value, 3.0, int, rule, "n") == "n=3.0: expected an integer >= 1"  # nothing converted
+    assert (
+        _refusal(check_value, 3.0, int, rule, "n") == "n=3.0: expected an integer >= 1"
+    )  # nothing converted
     for fn in (parse_text, coerce_value, check_value):
         assert _refusal(fn, "0" if fn is not check_value else 0, int, rule, "n").endswith(
             ": expected an integer >= 1"

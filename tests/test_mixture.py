@@ -91,7 +91,10 @@ def test_shipped_specs_match_the_paper() -> None:
             {"name": "m", "datasets": [{"name": "a", "weight": 1.0, "paper_samples": -1}]},
             r"datasets\[0\] \(a\)\.paper_samples=-1: expected an integer >= 0 or null",
         ),
-        ({"name": "a b", "datasets": [{"name": "a", "weight": 1.0}]}, "name='a b': expected a name of letters"),
+        (
+            {"name": "a b", "datasets": [{"name": "a", "weight": 1.0}]},
+            "name='a b': expected a name of letters",
+        ),
         ({"name": "m", "weighting": "uniform", "datasets": []}, "weighting='uniform': expected one of"),
         (
             {"name": "m", "epoch_size": -3, "datasets": [{"name": "a", "weight": 1.0}]},
