@@ -187,8 +187,8 @@ def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dty
     """Inverse of ``encode_points``: bytes -> array of ``shape`` (..., H, W, 3) and ``dtype``.
 
     Decodes straight into the stored dtype (float16 stays float16) in a few passes over preallocated
-    planes: the three Blosc streams into one (3, H, W) unsigned buffer, zig-zag undone in place on all
-    three at once, z's left delta summed in place, the two predictions added in place, then one interleave.
+    planes: the three Blosc streams into one (3, H, W) unsigned buffer, zig-zag undone in place plane by
+    plane, z's left delta summed in place, the two predictions added in place, then one interleave.
     ``decode_points_reference`` is the plain version it is tested against.
     """
     dtype = np.dtype(dtype)
@@ -199,8 +199,7 @@ def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dty
     pos += 4 * (w + h)
     ut = _UINT[itemsize]
     planes = np.empty((3, h, w), ut)
-    pos = _decode_streams(buf, pos, planes, h, w, itemsize)
-    _unzigzag(planes)
+    pos = _decode_streams(buf, pos, planes, h, w, itemsize, unzigzag=True)
     zb = _row_cumsum(planes[2])  # z: the bits were left-delta coded
     fdt = np.dtype(_FLOAT[itemsize])
     z = zb.view(fdt)
@@ -231,8 +230,11 @@ def _pm_header(buf: memoryview, shape: tuple[int, ...], dtype: np.dtype) -> tupl
     return h, w, itemsize, _PM_HEADER.size
 
 
-def _decode_streams(buf: memoryview, pos: int, planes: np.ndarray, h: int, w: int, itemsize: int) -> int:
-    """The three Blosc residual streams (x, y, z) into ``planes[0..2]``; returns the offset after them."""
+def _decode_streams(
+    buf: memoryview, pos: int, planes: np.ndarray, h: int, w: int, itemsize: int, unzigzag: bool = False
+) -> int:
+    """The three Blosc residual streams (x, y, z) into ``planes[0..2]``, zig-zag undone if ``unzigzag``
+    (plane by plane, while it is in cache: 1.6x faster at 512 than on all three); returns the offset after."""
     blosc = _blosc(0, False)  # decoding needs no parameters; this also pins one thread
     for i in range(3):
         if pos + 4 > len(buf):
@@ -246,6 +248,8 @@ def _decode_streams(buf: memoryview, pos: int, planes: np.ndarray, h: int, w: in
                 f"{POINTMAP_CODEC}: a plane holds {nbytes} bytes, expected {h * w * itemsize}"
             )
         blosc.decode(buf[pos : pos + n], out=planes[i])
+        if unzigzag:
+            _unzigzag(planes[i])
         pos += n
     return pos
 
