@@ -885,6 +885,7 @@ def bench_predict(
     import numpy as np
     from PIL import Image
 
+    import pointdit.predict as predict_mod
     from pointdit import checkpoint as ckpt
     from pointdit.cli import main as cli_main
     from pointdit.predict import predict_image
@@ -941,7 +942,7 @@ def bench_predict(
         "cli_wall_s": round(wall, 2),
         "predict_image_ms": round(statistics.median(times), 1),
         "outputs": sorted(p.name for p in (root / "pred").iterdir()),
-        "precision": "fp32 (predict does not autocast)",
+        "precision": "bf16 autocast" if dev.type in predict_mod.BF16_AUTOCAST_DEVICES else "fp32",
     }
 
 
@@ -982,7 +983,7 @@ def run(args) -> dict[str, Any]:
         "peak_table_entry": label,
         "encoder_weights": RANDOM_WEIGHTS_NOTE,
         "flop_count": "pointdit.model.flops_breakdown: 2 x MAC of matmuls and attention; train = 3 x trunk + encoder",
-        "attention": None,
+        "attention": {},  # per model
         "train": [],
         "latency": [],
         "data_path": None,
@@ -1017,10 +1018,9 @@ def run(args) -> dict[str, Any]:
         model = part(f"build {name}", 5, build, name, resolutions[0], dev)
         if model is None:
             continue
-        if report["attention"] is None:
-            report["attention"] = part(
-                "attention check", 5, check_attention, model, dev, resolutions[-1], True
-            )
+        att = part(f"attention check {name}", 5, check_attention, model, dev, resolutions[-1], True)
+        if att:
+            report["attention"][name] = att
         for res in resolutions:
             left = deadline - time.monotonic()
             per = left / (len(resolutions) - resolutions.index(res) + 0.5)
@@ -1149,9 +1149,11 @@ def notes(report: dict[str, Any], dev: torch.device) -> list[str]:
             "reduction orders), eager vs compiled, or with deterministic algorithms off (atomic-add backward kernels, "
             "cuBLAS split-K workspaces); CPU and CUDA draw different noise (each device's own generator)."
         )
-    att = report.get("attention") or {}
-    if att and not att.get("all_layers_fused"):
-        out.append(f"attention: not every layer reached a fused SDPA kernel: {att.get('backends')}")
+    for name, att in (report.get("attention") or {}).items():
+        if not att.get("all_layers_fused"):
+            out.append(
+                f"attention {name}: not every layer reached a fused SDPA kernel: {att.get('backends')}"
+            )
     return out
 
 
@@ -1161,11 +1163,10 @@ def print_table(r: dict[str, Any]) -> None:
 
     print(f"\n== gpu_check on {r['device']} (torch {r['torch']}, CUDA {r['cuda']}), {r['elapsed_s']} s ==")
     print(f"   {r['encoder_weights']}")
-    att = r.get("attention")
-    if att:
+    for name, att in (r.get("attention") or {}).items():
         print(
-            f"attention @{att['resolution']}: SDPA backends {att['backends']}, {att['sdpa_forward_calls']}/"
-            f"{att['attention_layers']} layers fused, query dtypes {att['sdpa_query_dtypes']}, dtypes {att['dtypes']}"
+            f"attention {name}@{att['resolution']}: SDPA {att['backends']}, {att['sdpa_forward_calls']}/"
+            f"{att['attention_layers']} layers fused, queries {att['sdpa_query_dtypes']}, dtypes {att['dtypes']}"
         )
     print(
         f"\n{'train':<18}{'batch':>7}{'samples/s':>11}{'TFLOP/s':>9}{'MFU':>7}{'mem GiB':>9}{'reads/step':>11}  how"
@@ -1218,7 +1219,7 @@ def parse_args(argv: list[str] | None = None):
     args.latency_runs = 3 if q else 20  # --quick: the code path, not a figure
     args.dp_steps, args.dp_workers, args.dp_batch, args.dp_res = (4, 1, 2, 32) if q else (200, 4, 16, 64)
     args.eval_images = 2 if q else 32
-    args.compile_need = 25.0 if q else 60.0
+    args.compile_need = 25.0 if q else 90.0  # compiling cannot be interrupted: ask for room up front
     if q:
         args.cpu = True
         args.no_compile = args.no_compile or not args.compile

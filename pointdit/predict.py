@@ -48,6 +48,8 @@ MAX_NORM = 2.9
 CAMERA_FIT_MAX_POINTS = 20000
 # plausible focal / half the longer side: fields of view of ~168 down to ~1 degrees
 FOCAL_RANGE = (0.1, 100.0)
+# Device types on which the sampler runs under bf16 autocast, as `pointdit eval` does (tests add "cpu").
+BF16_AUTOCAST_DEVICES: tuple[str, ...] = ("cuda",)
 
 
 @dataclass
@@ -328,7 +330,9 @@ def predict_image(
     square, box = letterbox(image, size)
     x = image_to_float(torch.from_numpy(square).to(device).permute(2, 0, 1)[None])
     gen = torch.Generator(device=device).manual_seed(int(seed)) if init == "noise" else None
-    out = sample(model, x, steps=steps, init=init, generator=gen, cfg=flow_cfg)
+    # bf16 autocast on CUDA as in evaluation (float32 matmuls run at a fraction of the bf16 rate there)
+    with torch.autocast(device.type, torch.bfloat16, enabled=device.type in BF16_AUTOCAST_DEVICES):
+        out = sample(model, x, steps=steps, init=init, generator=gen, cfg=flow_cfg)
     keep_sq = filter_prediction(out, MAX_NORM)[0].cpu().numpy()
     pred_sq = out[0].permute(1, 2, 0).float().cpu().numpy()
 

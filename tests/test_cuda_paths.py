@@ -185,6 +185,27 @@ def test_bf16_eval_metrics_close_to_fp32(data, runs, monkeypatch) -> None:
     assert differ  # bf16 really ran
 
 
+def test_bf16_predict_close_to_fp32(runs, monkeypatch) -> None:
+    """`pointdit predict`'s CUDA branch (bf16 autocast around the sampler, as eval) on the CPU: the normalised
+    points move by bf16 rounding only (measured ~1e-3 of their scale; allowed 1e-2), finite, and not equal."""
+    import numpy as np
+
+    import pointdit.predict as predict_mod
+    from pointdit.loading import load_model_from_checkpoint
+    from pointdit.predict import predict_image
+
+    ckpt = runs["fp32"]["result"].run_dir / "checkpoints" / "last.pt"
+    model, _ = load_model_from_checkpoint(ckpt, device="cpu", use_ema=False)
+    image = np.random.default_rng(0).integers(0, 256, (24, 40, 3), dtype=np.uint8)
+    fp32 = predict_image(model, image)["points"]
+    monkeypatch.setattr(predict_mod, "BF16_AUTOCAST_DEVICES", ("cuda", "cpu"))
+    bf16 = predict_image(model, image)["points"]
+    assert bf16.dtype == np.float32 and np.isfinite(bf16).all()
+    scale = float(np.abs(fp32).max())
+    assert scale > 0 and np.abs(bf16 - fp32).max() <= 1e-2 * scale
+    assert not np.array_equal(bf16, fp32)  # autocast really ran
+
+
 def test_no_host_reads_in_the_training_step_except_at_log_steps(data) -> None:
     """Reading a device tensor on the host (item(), float(), .cpu(), .tolist(), a copy to a host tensor) makes
     the CPU wait for the GPU. The real loop may do it only where it logs and checkpoints (here the last step);

@@ -175,7 +175,7 @@ def test_quick_run_writes_every_figure(tmp_path: Path) -> None:
         assert row["batch_search"]
     assert {(x["steps"], x["runs"]) for x in r["latency"]} == {(1, 3), (4, 3)}
     assert all(x["median_ms"] > 0 for x in r["latency"])
-    att = r["attention"]
+    att = r["attention"]["tiny"]
     assert att["all_layers_fused"] and att["sdpa_query_dtypes"] == {"bfloat16": att["attention_layers"]}
     assert att["dtypes"]["trunk_block0_qkv_out"] == att["dtypes"]["encoder_block0_mlp_out"] == "bfloat16"
     dp = r["data_path"]
