@@ -176,8 +176,8 @@ def _f16_to_f32(a: np.ndarray) -> np.ndarray:
 
 def _f32_to_f16(a: np.ndarray) -> np.ndarray:
     """float32 -> float16, round to nearest even, bit-identical to numpy's ``astype`` on every quiet value
-    (ties, the subnormal range and the overflow edge are tested; a signalling NaN may differ, and a
-    product is never one); cv2 is ~8x numpy's cast."""
+    (all 2^32 float32 patterns compared once: only the signalling NaNs differ, and a product is never one;
+    the tests check ties, the subnormal range and the overflow edge); cv2 is ~8x numpy's cast."""
     import cv2
 
     return cv2.multiply(a, 1.0, dtype=cv2.CV_16F)
