@@ -1174,7 +1174,7 @@ def print_table(r: dict[str, Any]) -> None:
     for t in r["train"]:
         tag = f"{t['config']}@{t['resolution']}{' compiled' if t['compile'] else ''}"
         print(
-            f"{tag:<18}{t.get('batch', 0):>7}{f(t.get('samples_per_s')):>11}{f(t.get('tflops'), '{:.2f}'):>9}"
+            f"{tag:<18}{t.get('batch', 0):>7}{f(t.get('samples_per_s')):>11}{f(t.get('tflops'), '{:.3g}'):>9}"
             f"{f(t.get('mfu'), '{:.1%}'):>7}{f(t.get('peak_mem_gib')):>9}{f(t.get('host_reads_per_step')):>11}  "
             f"{t.get('batch_search', t.get('note', ''))}"
         )
