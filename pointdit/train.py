@@ -169,8 +169,11 @@ def build_state(cfg: TrainConfig, info: DistInfo, resume: bool = False) -> tuple
     # Optimizer and EMAs after wrapping: fully_shard replaces the parameters (DDP and one process keep them).
     named = model.trainable_named_parameters()
     params = [p for _, p in named]
+    # The fused kernel on CUDA (one launch for all parameters instead of a multi-tensor loop); the CPU keeps the
+    # reference implementation, whose results the exact-resume tests pin.
+    on_cuda = bool(params) and params[0].device.type == "cuda"
     optimizer = torch.optim.AdamW(
-        params, lr=0.0, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay, fused=False
+        params, lr=0.0, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay, fused=on_cuda
     )
     state = TrainState(
         model=ModelPart(model, root, FlowLoss.PREFIX),
