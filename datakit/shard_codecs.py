@@ -34,6 +34,15 @@ from typing import Any
 
 import numpy as np
 
+from datakit.array_passes import (
+    ChunkDecodeError,
+    f16_to_f32,
+    f32_to_f16,
+    interleave3,
+    row_cumsum,
+    zstd_decode_into,
+)
+
 POINTMAP_CODEC = "datakit.pointmap"
 IMAGE_CODEC = "datakit.image"
 _PM_MAGIC = b"DKP1"
@@ -44,10 +53,6 @@ RATIO_LIMIT = 1.0e4  # |x / z| beyond this (a grazing ray) is predicted as 0: ke
 _UINT = {2: np.uint16, 4: np.uint32}
 _INT = {2: np.int16, 4: np.int32}
 _FLOAT = {2: np.float16, 4: np.float32}
-
-
-class ChunkDecodeError(ValueError):
-    """A stored chunk does not decode to what its header says (a damaged or foreign chunk)."""
 
 
 # --- integer helpers ---------------------------------------------------------------------------------------
@@ -85,7 +90,7 @@ def _blosc(level: int, bit: bool):
 def _ratios(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares x / z per column and y / z per row over the finite points with z != 0 (float32)."""
     if x.dtype == np.float16:  # exact casts (cv2: ~8x numpy's), so the same values and the same mask
-        x, y, z = _f16_to_f32(x), _f16_to_f32(y), _f16_to_f32(z)
+        x, y, z = f16_to_f32(x), f16_to_f32(y), f16_to_f32(z)
     ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(z) & (z != 0)
     z64 = np.where(ok, z, 0.0).astype(np.float64)
     x64, y64 = np.where(ok, x, 0.0).astype(np.float64), np.where(ok, y, 0.0).astype(np.float64)
@@ -105,7 +110,7 @@ def _predict(z32: np.ndarray, ratio: np.ndarray, dtype: np.dtype) -> np.ndarray:
     with np.errstate(over="ignore", invalid="ignore"):
         pred = z32 * ratio
     if dtype.itemsize == 2:
-        pred = _f32_to_f16(pred)  # bit-identical to numpy's astype on a product (see _f32_to_f16)
+        pred = f32_to_f16(pred)  # bit-identical to numpy's astype on a product (see datakit.array_passes)
     return pred.view(_UINT[dtype.itemsize])
 
 
@@ -123,7 +128,7 @@ def encode_points(chunk: np.ndarray, level: int = 3) -> bytes:
     u = planes.view(_UINT[dtype.itemsize])
     dz = u[2].copy()
     dz[:, 1:] -= u[2][:, :-1]
-    z32 = _f16_to_f32(z) if dtype.itemsize == 2 else z
+    z32 = f16_to_f32(z) if dtype.itemsize == 2 else z
     streams = [
         _blosc(level, True).encode(_zigzag(u[0] - _predict(z32, rx[None, :], dtype))),
         _blosc(level, True).encode(_zigzag(u[1] - _predict(z32, ry[:, None], dtype))),
@@ -137,50 +142,6 @@ def encode_points(chunk: np.ndarray, level: int = 3) -> bytes:
     for s in streams:
         parts += [struct.pack("<I", len(s)), bytes(s)]
     return b"".join(parts)
-
-
-def _row_cumsum(a: np.ndarray) -> np.ndarray:
-    """Wrapping running sums along axis 1 of an unsigned (H, W) or (H, W, C) array: the result
-    is bit-identical to ``np.cumsum(a, axis=1, dtype=a.dtype)`` (``a`` may be overwritten).
-
-    Why not ``np.cumsum``: a running sum along a row is one dependency chain per row and channel (~2 ns per
-    element, latency-bound). Here each row is cut into ``b`` blocks, the h * b blocks are summed side by side
-    (a transposed copy, one vectorised add per block column), and every block then gets the totals of the
-    blocks before it. Sums modulo 2^bits are associative, so the order does not change a bit.
-    """
-    h, w = a.shape[:2]
-    c = int(np.prod(a.shape[2:], dtype=np.int64))
-    b = next((k for k in (16, 8, 4) if w % k == 0 and w // k >= 16), 0)
-    if b == 0 or h * b < 64 or c > 1 or not a.flags.c_contiguous:  # (H, W, C): numpy's is as fast
-        return np.cumsum(a, axis=1, dtype=a.dtype, out=a)
-    import cv2
-
-    n = w // b
-    t = cv2.transpose(a.reshape(h * b, n))  # (n, h*b): column j of every block, the blocks side by side
-    for j in range(1, n):
-        np.add(t[j], t[j - 1], out=t[j])
-    tot = t[-1].reshape(h, b)  # each block's total
-    carry = np.zeros((h, b), a.dtype)
-    np.cumsum(tot[:, :-1], axis=1, dtype=a.dtype, out=carry[:, 1:])  # totals of the blocks before each block
-    t += carry.reshape(t.shape[1:])
-    return cv2.transpose(t).reshape(a.shape)
-
-
-def _f16_to_f32(a: np.ndarray) -> np.ndarray:
-    """float16 -> float32 (exact; cv2 is ~8x numpy's cast). A signalling NaN comes back quiet, which the
-    prediction below does not see: a float32 multiply quiets it either way."""
-    import cv2
-
-    return cv2.multiply(a, 1.0, dtype=cv2.CV_32F)
-
-
-def _f32_to_f16(a: np.ndarray) -> np.ndarray:
-    """float32 -> float16, round to nearest even, bit-identical to numpy's ``astype`` on every quiet value
-    (all 2^32 float32 patterns compared once: only the signalling NaNs differ, and a product is never one;
-    the tests check ties, the subnormal range and the overflow edge); cv2 is ~8x numpy's cast."""
-    import cv2
-
-    return cv2.multiply(a, 1.0, dtype=cv2.CV_16F)
 
 
 def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
@@ -200,17 +161,17 @@ def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dty
     ut = _UINT[itemsize]
     planes = np.empty((3, h, w), ut)
     pos = _decode_streams(buf, pos, planes, h, w, itemsize, unzigzag=True)
-    zb = _row_cumsum(planes[2])  # z: the bits were left-delta coded
+    zb = row_cumsum(planes[2])  # z: the bits were left-delta coded
     fdt = np.dtype(_FLOAT[itemsize])
     z = zb.view(fdt)
-    z32 = _f16_to_f32(z) if itemsize == 2 else z
+    z32 = f16_to_f32(z) if itemsize == 2 else z
     pred = np.empty((h, w), np.float32)
     with np.errstate(over="ignore", invalid="ignore"):
         for i, ratio in ((0, rx[None, :]), (1, ry[:, None])):
             np.multiply(z32, ratio, out=pred)  # the encoder's float32 product, bit for bit
-            p = _f32_to_f16(pred) if itemsize == 2 else pred
+            p = f32_to_f16(pred) if itemsize == 2 else pred
             planes[i] += p.view(ut)
-    out = _interleave(planes[0], planes[1], zb)
+    out = interleave3(planes[0], planes[1], zb)
     return out.view(fdt).reshape(shape) if fdt == dtype else out.view(fdt).astype(dtype).reshape(shape)
 
 
@@ -254,16 +215,6 @@ def _decode_streams(
     return pos
 
 
-def _interleave(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Three unsigned (H, W) planes -> (H, W, 3) interleaved (cv2.merge: a pure copy of the bits, ~4x
-    numpy's stack); 32-bit words travel as int32, which cv2 moves untouched."""
-    import cv2
-
-    if x.itemsize == 2:
-        return cv2.merge([x, y, z])
-    return cv2.merge([x.view(np.int32), y.view(np.int32), z.view(np.int32)]).view(x.dtype)
-
-
 def decode_points_reference(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
     """The straightforward decoder (numpy only, one step per line of the format): the reference that
     ``decode_points`` is tested against."""
@@ -284,16 +235,6 @@ def decode_points_reference(buf: bytes | memoryview, shape: tuple[int, ...], dty
     yb = ry_ + _predict(z32, ry[:, None], fdt)
     out = np.stack([xb, yb, zb], axis=-1).view(fdt)
     return out.astype(dtype, copy=False).reshape(shape)
-
-
-def all_finite(points: np.ndarray) -> bool:
-    """True if no coordinate is inf or NaN: the reader's guard against a damaged chunk. For float16, on the
-    bits (exponent all ones = inf or NaN): ``max(bits & 0x7fff) < 0x7c00`` is two SIMD passes, ~1.8x the
-    ``(bits & 0x7c00) != 0x7c00`` test and ~7x ``np.isfinite`` on float16; float32 uses ``np.isfinite``."""
-    if points.dtype == np.float16:
-        bits = points.view(np.uint16)
-        return bits.size == 0 or int(np.bitwise_and(bits, 0x7FFF).max()) < 0x7C00
-    return bool(np.isfinite(points).all())
 
 
 # --- images ------------------------------------------------------------------------------------------------
@@ -369,46 +310,7 @@ def decode_image(buf: bytes | memoryview, shape: tuple[int, ...]) -> np.ndarray:
             raise ChunkDecodeError(f"{IMAGE_CODEC}: JPEG chunk does not decode to {h}x{w}x3")
         return np.ascontiguousarray(img[..., ::-1]).reshape(shape)
     raw = zstd_decode_into(payload, np.empty((h, w, c), np.uint8), IMAGE_CODEC)
-    return _row_cumsum(raw).reshape(shape)
-
-
-def zstd_decode_into(payload: bytes | memoryview, out: np.ndarray, what: str) -> np.ndarray:
-    """A zstd frame decoded straight into ``out`` (no intermediate bytes object). The frame must hold
-    exactly ``out.nbytes`` bytes (read from its header, where numcodecs writes it: decoding into a larger
-    ``out`` would leave it partly unwritten, silently), else ``ChunkDecodeError`` naming ``what``."""
-    from numcodecs import Zstd
-
-    size = _zstd_content_size(memoryview(payload))
-    if size == -1:  # a frame without a content size (not numcodecs'): decode, then compare
-        try:
-            data = memoryview(Zstd().decode(payload)).cast("B")
-        except (RuntimeError, ValueError) as exc:
-            raise ChunkDecodeError(f"{what}: chunk does not decode ({exc})") from exc
-        size = data.nbytes
-        if size == out.nbytes:
-            out.reshape(-1).view(np.uint8)[:] = np.frombuffer(data, np.uint8)
-            return out
-    if size != out.nbytes:
-        raise ChunkDecodeError(f"{what}: chunk holds {size} bytes (zstd frame header), expected {out.nbytes}")
-    try:
-        Zstd().decode(payload, out=out)
-    except (RuntimeError, ValueError) as exc:  # a damaged frame
-        raise ChunkDecodeError(f"{what}: chunk does not decode ({exc})") from exc
-    return out
-
-
-def _zstd_content_size(buf: memoryview) -> int:
-    """The content size in a zstd frame header (RFC 8878 sec. 3.1.1.1); -1 if absent or not a frame."""
-    if len(buf) < 6 or bytes(buf[:4]) != b"\x28\xb5\x2f\xfd":
-        return -1
-    fhd = buf[4]
-    fcs_flag, single, dict_flag = fhd >> 6, (fhd >> 5) & 1, fhd & 3
-    pos = 5 + (0 if single else 1) + (0, 1, 2, 4)[dict_flag]
-    n = (1 if single else 0, 2, 4, 8)[fcs_flag]
-    if n == 0 or len(buf) < pos + n:
-        return -1
-    v = int.from_bytes(buf[pos : pos + n], "little")
-    return v + 256 if n == 2 else v
+    return row_cumsum(raw).reshape(shape)
 
 
 # --- zarr v3 codecs ----------------------------------------------------------------------------------------

@@ -12,7 +12,8 @@ import os
 
 import numpy as np
 
-from datakit.shard_codecs import IMAGE_CODEC, POINTMAP_CODEC, decode_image, decode_points, zstd_decode_into
+from datakit.array_passes import zstd_decode_into
+from datakit.shard_codecs import IMAGE_CODEC, POINTMAP_CODEC, decode_image, decode_points
 from datakit.storage import Store, StoreError, open_store
 
 

@@ -43,8 +43,9 @@ from typing import Any
 
 import numpy as np
 
+from datakit.array_passes import all_finite
 from datakit.schema import Sample
-from datakit.shard_codecs import ImageCodecSpec, all_finite, zarr_codecs
+from datakit.shard_codecs import ImageCodecSpec, zarr_codecs
 from datakit.shard_direct import DirectArray, ShardCorruptError, _NotDirect
 from datakit.storage import Store, StoreError, atomic_dir, check_key, is_url, open_store
 

@@ -9,19 +9,23 @@ import numpy as np
 import pytest
 from numcodecs import Zstd
 
+from datakit import array_passes
+from datakit.array_passes import (
+    ChunkDecodeError,
+    _cv2_float16,
+    all_finite,
+    f16_to_f32,
+    f32_to_f16,
+    row_cumsum,
+    zstd_decode_into,
+)
 from datakit.geometry import backproject, intrinsics_from_fov
 from datakit.shard_codecs import (
-    ChunkDecodeError,
-    _f16_to_f32,
-    _f32_to_f16,
-    _row_cumsum,
-    all_finite,
     decode_image,
     decode_points,
     decode_points_reference,
     encode_image,
     encode_points,
-    zstd_decode_into,
 )
 from tests.analytic_scene import checker_image, render
 
@@ -59,8 +63,10 @@ def _cases() -> list[np.ndarray]:
     return cases
 
 
+@pytest.mark.parametrize("cv2_casts", [True, False], ids=["cv2", "numpy-fallback"])
 @pytest.mark.parametrize("dtype", [np.float16, np.float32])
-def test_point_decoder_equals_the_reference_and_the_input(dtype) -> None:
+def test_point_decoder_equals_the_reference_and_the_input(dtype, cv2_casts, monkeypatch) -> None:
+    monkeypatch.setattr(array_passes, "_CV2_F16", cv2_casts)  # False: an OpenCV without float16 arithmetic
     for pts in _cases():
         a = pts.astype(dtype)[None]
         assert np.isfinite(a).all()
@@ -85,16 +91,17 @@ def test_point_decoder_on_every_float16_pattern() -> None:
 def test_blocked_running_sum_equals_cumsum(dtype, shape) -> None:
     a = np.random.default_rng(0).integers(0, np.iinfo(dtype).max, shape, dtype=np.uint64).astype(dtype)
     want = np.cumsum(a, axis=1, dtype=dtype)
-    got = _row_cumsum(a.copy())
+    got = row_cumsum(a.copy())
     assert got.dtype == dtype
     np.testing.assert_array_equal(got, want)
 
 
 def test_cv2_float_casts_equal_numpy() -> None:
+    assert _cv2_float16()  # this environment's OpenCV (5.x) does float16: the fast casts are what is tested
     f16 = F16_BITS.view(np.float16).reshape(256, 256)
     # every float16 pattern but the signalling NaNs (cv2 returns them quiet)
     quiet = ~(np.isnan(f16) & ((F16_BITS.reshape(256, 256) & 0x0200) == 0))
-    _same_bits(_f16_to_f32(f16)[quiet], f16.astype(np.float32)[quiet])
+    _same_bits(f16_to_f32(f16)[quiet], f16.astype(np.float32)[quiet])
     # float32 -> float16: every float16 midpoint (a tie: round to even), one float32 step either side, the
     # subnormal range, the overflow edge (65504 .. 65520 .. inf) and random patterns
     mid = (f16[np.isfinite(f16)].astype(np.float64)).ravel()
@@ -110,7 +117,7 @@ def test_cv2_float_casts_equal_numpy() -> None:
     f32 = bits.view(np.float32)
     f32 = f32[: f32.size // 64 * 64].reshape(-1, 64)
     with np.errstate(over="ignore"):
-        _same_bits(_f32_to_f16(f32), f32.astype(np.float16))
+        _same_bits(f32_to_f16(f32), f32.astype(np.float16))
 
 
 def test_image_decoder_equals_a_plain_cumsum() -> None:
