@@ -194,11 +194,12 @@ def evaluate_benchmark(
             n_valid = int(valid_t.sum())
             rec: dict[str, Any] = {"row": row_of(sid), "id": sid, "valid_px": n_valid}
             for s in settings:
-                scored = valid_t
+                scored, n_scored = valid_t, n_valid  # one device read per count, not one per use
                 if cfg.max_norm is not None and s.init != "plane":
                     scored = valid_t & (preds[s.name][j].norm(dim=-1) <= cfg.max_norm)
-                    rec.setdefault("filtered_px", {})[s.name] = n_valid - int(scored.sum())
-                if int(scored.sum()) < MIN_VALID_PX:
+                    n_scored = int(scored.sum())
+                    rec.setdefault("filtered_px", {})[s.name] = n_valid - n_scored
+                if n_scored < MIN_VALID_PX:
                     rec[s.name] = None  # too few GT pixels to align: counted, not scored
                     continue
                 m = evaluate_sample(preds[s.name][j], gt_b[j], scored, compute_bf1=bench.bf1, sample_id=sid)
