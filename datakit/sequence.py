@@ -30,6 +30,7 @@ from datakit.seeding import seeded_rng
 
 SEQUENCE_VERSION = 1  # bump when the position -> row function changes (it invalidates resume)
 DRAW_BLOCK = 4096
+# integer keys are SeedSequence words as they are (datakit.seeding): the sequence of SEQUENCE_VERSION 1
 _TAG_DRAW, _TAG_EPOCH, _TAG_SUBSTITUTE = 0xD7A3, 0xE90C, 0x5B57
 
 
@@ -45,11 +46,6 @@ class SequenceRows(Protocol):
     weights: np.ndarray  # per component, sums to 1
 
     def __len__(self) -> int: ...
-
-
-def _rng(seed: int, tag: int, *words: int) -> np.random.Generator:
-    # integer keys are SeedSequence words as they are (datakit.seeding): the sequence of SEQUENCE_VERSION 1
-    return seeded_rng(seed, tag, *words)
 
 
 class Sequence:
@@ -79,12 +75,12 @@ class Sequence:
         if b is not None:
             return b
         if self.mode == "draws":
-            rng = _rng(self.seed, _TAG_DRAW, SEQUENCE_VERSION, k)
+            rng = seeded_rng(self.seed, _TAG_DRAW, SEQUENCE_VERSION, k)
             comp = rng.choice(len(self._counts), size=DRAW_BLOCK, p=self.rows.weights)
             local = rng.integers(0, self._counts[comp])
             b = self._flat[self._offsets[comp] + local]
         else:  # epochs: block k is epoch k's permutation
-            rng = _rng(self.seed, _TAG_EPOCH, SEQUENCE_VERSION, k)
+            rng = seeded_rng(self.seed, _TAG_EPOCH, SEQUENCE_VERSION, k)
             n = len(self.rows)
             b = rng.permutation(n).astype(np.int32 if n < 2**31 else np.int64)
         self._blocks[k] = b
@@ -108,7 +104,7 @@ class Sequence:
     def substitute(self, position: int, row: int, attempt: int) -> int:
         """A deterministic replacement for an unreadable row: uniform within the same component."""
         comp_rows = self.rows.comp_rows[int(self.rows.comp_code[row])]
-        rng = _rng(self.seed, _TAG_SUBSTITUTE, position, attempt)
+        rng = seeded_rng(self.seed, _TAG_SUBSTITUTE, position, attempt)
         return int(comp_rows[int(rng.integers(0, len(comp_rows)))])
 
 
