@@ -40,13 +40,6 @@ def check_hw(ref: SampleRef, root: Path, **arrays: np.ndarray) -> tuple[int, int
     return first  # type: ignore[return-value]
 
 
-def first_existing(candidates: list[Path]) -> Path | None:
-    for c in candidates:
-        if c.exists():
-            return c
-    return None
-
-
 def walk_dirs(
     root: Path, max_depth: int, stop: Callable[[Path], bool] | None = None
 ) -> Iterator[tuple[Path, int]]:
