@@ -33,7 +33,7 @@ from datakit.publish import loc, out_location, write_shard_at
 from datakit.schema import Sample
 from datakit.shards import SHARDS_DIR, write_shard
 from datakit.sources import SampleRef, Source, get_source, parse_options
-from datakit.storage import atomic_write, is_url, parse_temp_name
+from datakit.storage import is_url, parse_temp_name
 
 PARTS_DIR = "parts"
 PLAN_FILE = "plan.json"
@@ -169,7 +169,7 @@ def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
         # where and when it ran (provenance: a cluster test checks every node took work; the bench's timeline)
         part.update(node=_node_id(), pid=os.getpid(), started=started, seconds=time.time() - started)
         part["cpu_seconds"] = time.process_time() - cpu0
-        _atomic_write_json(loc(out, PARTS_DIR, f"{plan.name}.json"), part)  # the shard's commit object
+        mf.write_json_at(loc(out, PARTS_DIR, f"{plan.name}.json"), part)  # the shard's commit object
     except OSError as exc:  # a full disk stops the run with one line (a sample's own fault is recorded above)
         if exc.errno == errno.ENOSPC:
             raise DiskFull(f"no space left on device while writing shard {plan.name} under {out}") from None
@@ -198,25 +198,10 @@ def _reason(exc: BaseException) -> str:
     return msg
 
 
-def _atomic_write_json(path: Path | str, obj: Any) -> None:
-    if is_url(path):
-        return mf.write_json_at(path, obj)  # one PUT: visible whole or not at all
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = json.dumps(obj, default=mf._json_default).encode()
-    atomic_write(path, lambda f: f.write(data), fsync=False)  # the rename publishes it; no fsync, as before
-
-
 def _load_part(out: Path | str, name: str) -> dict | None:
-    p = loc(out, PARTS_DIR, f"{name}.json")
-    if is_url(p):
-        try:
-            return mf.read_json_at(p)
-        except json.JSONDecodeError:
-            return None
-    if not p.exists():
-        return None
+    """A shard's part record, or None when it is missing or unreadable (the shard is then redone)."""
     try:
-        return json.loads(p.read_text())
+        return mf.read_json_at(loc(out, PARTS_DIR, f"{name}.json"))
     except json.JSONDecodeError:
         return None
 
@@ -348,7 +333,7 @@ def _convert_locked(cfg: ConvertConfig, source: Source, out: Path, t0: float) ->
                 f"{out} holds a different conversion (other dataset, options, shard size, limit or raw files); "
                 "use a new --out directory or delete this one"
             )
-    _atomic_write_json(plan_path, {"fingerprint": fingerprint, "shards": [p.name for p in plans]})
+    mf.write_json_at(plan_path, {"fingerprint": fingerprint, "shards": [p.name for p in plans]})
 
     parts: dict[str, dict] = {}
     for plan in plans:
@@ -402,8 +387,8 @@ def _convert_locked(cfg: ConvertConfig, source: Source, out: Path, t0: float) ->
     )
     if report.discovered != report.converted + report.failed:
         raise RuntimeError(f"internal error: {report.discovered} != {report.converted} + {report.failed}")
-    _atomic_write_json(
-        loc(out, mf.PROVENANCE_FILE),
+    mf.write_provenance(
+        out,
         {
             "dataset": source.name,
             "converter": f"{type(source).__module__}.{type(source).__name__}",
