@@ -2,9 +2,9 @@
 
 For each size (256 and 512 by default) the same procedural samples (``datakit.synth`` -> the ``procedural``
 converter's loading, as ``pipelines/bench_convert.py`` does) are written twice: as format 2 by ``write_shard``
-and as format 1 exactly as its writer made it (bytes + zstd level 3, float16 points, no chunk checksum). The
-chunk bytes are read into memory first, so what is timed is the decode alone, per array (``DirectArray.decode``:
-checksum + codec), plus the reader's non-finite check on the points; "total" is the sum, "read" is a whole
+and as format 1 exactly as its writer made it (``tests.fixtures.shards.write_v1_shard``: bytes + zstd level 3,
+float16 points, no chunk checksum). The chunk bytes are read into memory first, so what is timed is the decode
+alone, per array (``DirectArray.decode``: checksum + codec), plus the reader's non-finite check on the points; "total" is the sum, "read" is a whole
 ``ShardReader.read`` from the (page-cached) files. Timings are CPU time (``time.process_time``: the machine is
 shared) per sample, the best of ``--rounds`` rounds, the formats interleaved within each round. A third column
 times the format-2 encoders (``encode_points`` / ``encode_image``) and the rows also say bytes per sample.
@@ -21,34 +21,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-
-def _write_v1(out: Path, name: str, samples: list) -> None:
-    """A format-1 shard as format 1's writer made it: bytes + zstd level 3, float16 points, no checksum."""
-    import zarr
-    from zarr.codecs import ZstdCodec
-
-    from datakit import shards as sh
-
-    root = zarr.open_group(str(out / "shards" / f"{name}.zarr"), mode="w", zarr_format=3)
-    root.attrs["shard_format_version"] = 1
-    g = root.create_group(sh.group_name(samples[0].height, samples[0].width))
-    arrays = {
-        "image": (np.stack([s.image for s in samples]), "uint8"),
-        "points": (np.stack([s.points for s in samples]), "float16"),
-        "mask": (np.stack([sh.encode_mask(s.valid, s.sky) for s in samples]), "uint8"),
-    }
-    for key, (arr, dtype) in arrays.items():
-        a = g.create_array(
-            key,
-            shape=arr.shape,
-            chunks=(1, *arr.shape[1:]),
-            shards=arr.shape,
-            dtype=dtype,
-            compressors=ZstdCodec(level=sh.ZSTD_LEVEL),
-            fill_value=0,
-        )
-        a[...] = arr.astype(dtype)
 
 
 def _chunks(root: Path, shard: str, group: str) -> list[tuple[object, list[bytes | None]]]:
@@ -122,6 +94,7 @@ def bench_size(tmp: Path, size: int, n: int, rounds: int, points_dtype: str) -> 
     from datakit.shards import ShardReader, group_name, write_shard
     from datakit.sources import get_source
     from datakit.synth import SynthConfig, write_raw
+    from tests.fixtures.shards import write_v1_shard  # format 1 is no longer written by datakit
 
     raw = tmp / f"raw{size}"
     write_raw(raw, SynthConfig(n=n, size=size, seed=0), progress=False)
@@ -130,7 +103,7 @@ def bench_size(tmp: Path, size: int, n: int, rounds: int, points_dtype: str) -> 
     group = group_name(size, size)
     shard = "shards/s.zarr"
     roots = {1: tmp / f"f1_{size}", 2: tmp / f"f2_{size}"}
-    _write_v1(roots[1], "s", samples)
+    write_v1_shard(roots[1], "s", samples)
     write_shard(roots[2], "s", samples, points_dtype=points_dtype)
     chunks = {v: _chunks(r, shard, group) for v, r in roots.items()}
     readers = {v: ShardReader(r) for v, r in roots.items()}

@@ -21,7 +21,7 @@ from datakit.schema import Sample
 from datakit.shards import DirectArray, ShardCorruptError, ShardFormatError, ShardReader, write_shard
 from datakit.storage import LocalStore
 from datakit.stream import PointMapStream
-from tests.fixtures.shards import coord_sample, write_dataset
+from tests.fixtures.shards import coord_sample, write_dataset, write_v1_shard
 
 SHARD = "shards/shard_00000.zarr"
 
@@ -32,34 +32,6 @@ def _empty_sample(number: int, h: int = 24, w: int = 40, black: bool = True) -> 
     image = np.zeros_like(s.image) if black else s.image
     none = np.zeros((h, w), bool)
     return Sample(image, np.zeros_like(s.points), none, none.copy(), None, s.meta).validate()
-
-
-def _write_v1(out: Path, name: str, samples: list[Sample]) -> list[sh.StoredSample]:
-    """A format-1 shard exactly as the previous writer made it (bytes + zstd, no chunk checksum)."""
-    import zarr
-    from zarr.codecs import ZstdCodec
-
-    root = zarr.open_group(str(out / "shards" / f"{name}.zarr"), mode="w", zarr_format=3)
-    root.attrs["shard_format_version"] = 1
-    gname = sh.group_name(samples[0].height, samples[0].width)
-    g = root.create_group(gname)
-    arrays = {
-        "image": (np.stack([s.image for s in samples]), "uint8"),
-        "points": (np.stack([s.points for s in samples]), "float16"),
-        "mask": (np.stack([sh.encode_mask(s.valid, s.sky) for s in samples]), "uint8"),
-    }
-    for key, (arr, dtype) in arrays.items():
-        a = g.create_array(
-            key,
-            shape=arr.shape,
-            chunks=(1, *arr.shape[1:]),
-            shards=arr.shape,
-            dtype=dtype,
-            compressors=ZstdCodec(level=3),
-            fill_value=0,
-        )
-        a[...] = arr.astype(dtype)
-    return [sh.StoredSample(f"shards/{name}.zarr", gname, i, "float16") for i in range(len(samples))]
 
 
 def _dataset(tmp_path: Path) -> tuple[Path, list[tuple[str, str, int]]]:
@@ -86,7 +58,7 @@ def _dataset(tmp_path: Path) -> tuple[Path, list[tuple[str, str, int]]]:
         rows += [manifest_row(s, st) for s, st in zip(samples, stored)]
         where += [(st.shard, st.group, st.index) for st in stored]
     v1 = [coord_sample("f", 30 + i, invalid_cols=3) for i in range(3)] + [_empty_sample(33)]
-    stored = _write_v1(out, "shard_00004", v1)
+    stored = write_v1_shard(out, "shard_00004", v1)
     rows += [manifest_row(s, st) for s, st in zip(v1, stored)]
     where += [(st.shard, st.group, st.index) for st in stored]
     write_manifest(out, rows, "f", "test")
@@ -241,7 +213,7 @@ def test_non_finite_points_are_a_bad_sample(tmp_path: Path) -> None:
     write_manifest(tmp_path, [manifest_row(s, st) for s, st in zip([good, bad, good], stored)], "n", "t")
     with pytest.raises(ShardCorruptError, match="non-finite"):
         ShardReader(tmp_path).read(SHARD, "r24x40", 1)  # float32 (the writer keeps NaN out of float16)
-    _write_v1(tmp_path, "v1", [good, bad])  # format 1 forced float16: a NaN there is float16 too
+    write_v1_shard(tmp_path, "v1", [good, bad])  # format 1 forced float16: a NaN there is float16 too
     with pytest.raises(ShardCorruptError, match="1 points decode to non-finite"):
         ShardReader(tmp_path).read("shards/v1.zarr", "r24x40", 1)
     stream = PointMapStream(tmp_path, 16, batch_size=3, train=False)
