@@ -390,12 +390,6 @@ class ShardCache:
         return self.reader(root).read(shard, group, index)
 
 
-def _join(root: str, rel: str) -> str:
-    if "://" in root:
-        return root.rstrip("/") + "/" + rel
-    return str(Path(root) / rel)
-
-
 # --- samples from manifest rows ---------------------------------------------------------------------------
 
 
