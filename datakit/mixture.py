@@ -380,9 +380,10 @@ def read_parquet_schema(path: str | Path, expected: str = PARQUET_EXPECTED) -> p
         raise ValueError(f"{p}: {what}, not parquet; expected {expected}") from None
 
 
-def mixture_metadata(path: str | Path) -> dict[str, Any]:
-    """The ``MixtureReport`` stored in a mixture parquet, as a dict ({} for a plain manifest)."""
-    meta = read_parquet_schema(path).metadata or {}
+def mixture_metadata(path: str | Path, schema: pa.Schema | None = None) -> dict[str, Any]:
+    """The ``MixtureReport`` stored in a mixture parquet, as a dict ({} for a plain manifest). ``schema``: the
+    file's schema when the caller has read it already (no second footer read, a round trip on a store)."""
+    meta = (schema if schema is not None else read_parquet_schema(path)).metadata or {}
     raw = meta.get(MIXTURE_META_KEY)
     return json.loads(raw) if raw else {}
 

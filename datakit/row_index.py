@@ -115,7 +115,7 @@ def load_rows(source: str | Path) -> RowIndex:
         weights[comp_code[first]] = wcol[first]
         from datakit.mixture import mixture_metadata
 
-        epoch = int(mixture_metadata(p).get("epoch_size") or n)
+        epoch = int(mixture_metadata(p, schema).get("epoch_size") or n)
     else:
         root = p.rsplit("/", 1)[0] if "://" in p else str(Path(p).resolve().parent)
         root_code, roots = np.zeros(n, np.int32), [root]
