@@ -50,8 +50,8 @@ class ModelPart:
     prefix: str = ""
 
     def state_dict(self, keep: bool = True) -> dict[str, torch.Tensor]:
-        keys = list(self.model.trainable_state_dict())
         if self.fsdp_root is not None:  # collective; only rank 0 receives the tensors
+            keys = list(self.model.trainable_state_dict())
             return gather_model_state_dict(self.fsdp_root, keys, prefix=self.prefix)
         if not keep:
             return {}
