@@ -174,10 +174,6 @@ class StoreFile(io.RawIOBase):
         return n
 
 
-def _out_file(out: str | Path, name: str) -> str | Path:
-    return join_location(out, name) if is_url(out) else Path(out) / name
-
-
 def write_manifest(
     out: str | Path,
     rows: list[dict],
@@ -195,18 +191,18 @@ def write_manifest(
     }
     meta.update({k.encode(): str(v).encode() for k, v in (storage or {}).items()})
     table = pa.Table.from_pylist(rows, schema=MANIFEST_SCHEMA).replace_schema_metadata(meta)
-    return write_table_at(_out_file(out, MANIFEST_FILE), table)
+    return write_table_at(join_location(out, MANIFEST_FILE), table)
 
 
 def write_failures(out: str | Path, failures: list[dict]) -> str | Path:
     return write_table_at(
-        _out_file(out, FAILURES_FILE), pa.Table.from_pylist(failures, schema=FAILURES_SCHEMA)
+        join_location(out, FAILURES_FILE), pa.Table.from_pylist(failures, schema=FAILURES_SCHEMA)
     )
 
 
 def write_excluded(out: str | Path, excluded: list[dict]) -> str | Path:
     return write_table_at(
-        _out_file(out, EXCLUDED_FILE), pa.Table.from_pylist(excluded, schema=EXCLUDED_SCHEMA)
+        join_location(out, EXCLUDED_FILE), pa.Table.from_pylist(excluded, schema=EXCLUDED_SCHEMA)
     )
 
 
@@ -226,7 +222,7 @@ def read_json_at(location: str | Path) -> Any | None:
 
 
 def write_provenance(out: str | Path, provenance: dict) -> None:
-    write_json_at(_out_file(out, PROVENANCE_FILE), provenance)
+    write_json_at(join_location(out, PROVENANCE_FILE), provenance)
 
 
 def resolve_manifest(path: str | Path, default_file: str = MANIFEST_FILE) -> str:
@@ -267,7 +263,7 @@ def manifest_metadata(path: str | Path) -> dict[str, str]:
 
 
 def _read_optional_table(out: str | Path, name: str) -> list[dict]:
-    loc = _out_file(out, name)
+    loc = join_location(out, name)
     if not is_url(loc):
         return pq.read_table(loc).to_pylist() if Path(loc).exists() else []
     try:
@@ -285,4 +281,4 @@ def read_excluded(out: str | Path) -> list[dict]:
 
 
 def read_provenance(out: str | Path) -> dict:
-    return read_json_at(_out_file(out, PROVENANCE_FILE)) or {}
+    return read_json_at(join_location(out, PROVENANCE_FILE)) or {}
