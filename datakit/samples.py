@@ -9,22 +9,17 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-from datakit.manifest import read_manifest
+from datakit.manifest import location_parent, read_manifest, resolve_manifest
 from datakit.schema import Sample
 from datakit.shards import ShardReader, sample_from_row
-from datakit.store_keys import is_url
 
 __all__ = ["iter_samples", "read_sample"]
 
 
 def _manifest_rows(manifest_path: str | Path) -> tuple[str, list[dict]]:
+    """(the dataset root its rows' shard paths are relative to, the rows)."""
     table = read_manifest(manifest_path)
-    p = str(manifest_path)
-    if is_url(p):
-        root = p.rsplit("/", 1)[0] if p.endswith(".parquet") else p.rstrip("/")
-    else:
-        root = str(Path(p).parent) if not Path(p).is_dir() else p
-    return root, table.to_pylist()
+    return location_parent(resolve_manifest(manifest_path)), table.to_pylist()
 
 
 def iter_samples(manifest_path: str | Path) -> Iterator[Sample]:
