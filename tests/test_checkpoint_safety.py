@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from pointdit import checkpoint as ckpt
+from tests.fixtures.shards import procedural_dataset
 
 
 class _Evil:
@@ -211,15 +212,7 @@ def test_remove_stale_temps_only_removes_dead_writers_files(tmp_path: Path) -> N
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> Path:
-    from datakit.convert import ConvertConfig, convert
-    from datakit.synth import SynthConfig, write_raw
-
-    root = tmp_path_factory.mktemp("ckpt_safety_data")
-    write_raw(root / "raw", SynthConfig(n=8, size=40, seed=1), progress=False)
-    convert(
-        ConvertConfig("procedural", root / "raw", root / "out", shard_size=4, use_ray=False, progress=False)
-    )
-    return root / "out"
+    return procedural_dataset(tmp_path_factory.mktemp("ckpt_safety_data"), n=8)
 
 
 def _cfg(shards: Path, out: Path, steps: int, *extra: str):

@@ -19,6 +19,7 @@ import pointdit.train as train_mod
 from pipelines.gpu_check import trainer_read_counter
 from pointdit.train import train
 from pointdit.train_config import load_config
+from tests.fixtures.shards import procedural_dataset
 
 ROOT = Path(__file__).resolve().parent.parent
 STEPS = 3
@@ -26,24 +27,10 @@ STEPS = 3
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> dict[str, Path]:
-    from datakit.convert import ConvertConfig, convert
-    from datakit.synth import SynthConfig, write_raw
-
     root = tmp_path_factory.mktemp("cuda_paths")
     out = {}
     for split, n in (("train", 8), ("test", 3)):
-        write_raw(root / split / "raw", SynthConfig(n=n, size=40, seed=2, split=split), progress=False)
-        convert(
-            ConvertConfig(
-                "procedural",
-                root / split / "raw",
-                root / split / "out",
-                shard_size=4,
-                use_ray=False,
-                progress=False,
-            )
-        )
-        out[split] = root / split / "out" / "manifest.parquet"
+        out[split] = procedural_dataset(root / split, n=n, seed=2, split=split) / "manifest.parquet"
     out["runs"] = root / "runs"
     return out
 

@@ -14,19 +14,12 @@ import torch
 from pointdit import checkpoint as ckpt
 from pointdit.train import FlowLoss, draw_time_and_noise, train
 from pointdit.train_config import load_config
+from tests.fixtures.shards import procedural_dataset
 
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> Path:
-    from datakit.convert import ConvertConfig, convert
-    from datakit.synth import SynthConfig, write_raw
-
-    root = tmp_path_factory.mktemp("train_data")
-    write_raw(root / "raw", SynthConfig(n=12, size=40, seed=1), progress=False)
-    convert(
-        ConvertConfig("procedural", root / "raw", root / "out", shard_size=4, use_ray=False, progress=False)
-    )
-    return root / "out"
+    return procedural_dataset(tmp_path_factory.mktemp("train_data"), n=12)
 
 
 def _cfg(shards: Path, out: Path, steps: int | str, **extra: str):
