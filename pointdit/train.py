@@ -32,7 +32,6 @@ from pointdit.distributed import (
     DistInfo,
     all_reduce_sum_int,
     cleanup,
-    full_tensor,
     init_distributed,
     is_fsdp,
     wrap_model,
@@ -227,7 +226,7 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
             loss, terms = forward(on["image"], norm.points, norm.weights, t, eps, camera)
         state.optimizer.zero_grad()
         loss.backward()
-        grad_norm = full_tensor(torch.nn.utils.clip_grad_norm_(state.params, clip))  # a DTensor under FSDP
+        grad_norm = torch.nn.utils.clip_grad_norm_(state.params, clip)  # FSDP: a DTensor, read at log steps
         state.optimizer.step()
         state.ema1.update(state.params)
         state.ema2.update(state.params)

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from datakit import atomic_write
-from pointdit.distributed import DistInfo, all_reduce_mean, all_reduce_sum_int
+from pointdit.distributed import DistInfo, all_reduce_mean, all_reduce_sum_int, full_tensor
 from pointdit.train_config import TrainConfig
 
 
@@ -130,7 +130,8 @@ class TrainMonitor:
             self.bar.update(1)
         if not (step % self.cfg.log.every == 0 or step == self.total):
             return
-        loss, norm = float(self.losses[-1]), float(grad_norm)
+        # grad_norm: a partial DTensor under FSDP, made whole here only (a collective: every rank is here)
+        loss, norm = float(self.losses[-1]), float(full_tensor(grad_norm))
         skipped_total = all_reduce_sum_int(skipped, self.info)  # a collective: every rank calls it
         if self.bar is not None:
             rate = self.bar.format_dict.get("rate") or 0.0  # tqdm's smoothed steps/s
