@@ -31,7 +31,8 @@ from datakit.fields import Rule, check_value
 from datakit.outlock import writer_lock
 from datakit.publish import loc, out_location, write_shard_at
 from datakit.schema import Sample
-from datakit.shards import SHARDS_DIR, write_shard
+from datakit.shard_codecs import ImageCodecSpec
+from datakit.shards import SHARD_FORMAT_VERSION, SHARDS_DIR, check_points_dtype, write_shard
 from datakit.sources import SampleRef, Source, get_source, parse_options
 from datakit.storage import is_url, parse_temp_name
 
@@ -119,9 +120,6 @@ def plan_shards(refs: list[SampleRef], shard_size: int) -> list[ShardPlan]:
 
 def shard_storage(cfg: ConvertConfig, source: Source) -> dict[str, str]:
     """How the shards store samples (validated before any work starts): recorded in the manifest metadata."""
-    from datakit.shard_codecs import ImageCodecSpec
-    from datakit.shards import SHARD_FORMAT_VERSION, check_points_dtype
-
     dtype = cfg.points_dtype or getattr(source, "points_dtype", "float16")
     return {
         "points_dtype": check_points_dtype(dtype),
