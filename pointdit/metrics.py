@@ -236,12 +236,8 @@ def evaluate_sample(
     s, t = align_points(p_lr, q_lr)
     a, b = align_depth(p_lr[:, 2], q_lr[:, 2])
     pa, da = s * pv + t, a * pv[:, 2] + b
-    out = {
-        "rel_p": float(rel_points(pa, qv)),
-        "delta1_p": float(delta1_points(pa, qv)),
-        "rel_d": float(rel_depth(da, qv[:, 2])),
-        "delta1_d": float(delta1_depth(da, qv[:, 2])),
-    }
+    scores = (rel_points(pa, qv), delta1_points(pa, qv), rel_depth(da, qv[:, 2]), delta1_depth(da, qv[:, 2]))
+    out = dict(zip(("rel_p", "delta1_p", "rel_d", "delta1_d"), torch.stack(scores).tolist()))  # one read
     if compute_bf1:
         depth = a * p[..., 2] + b
         out["bf1"] = si_boundary_f1(depth, q[..., 2], m if bf1_restrict_to_valid else None)
