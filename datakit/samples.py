@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from datakit.manifest import location_parent, read_manifest, resolve_manifest
+from datakit.mixture import resolve_root
 from datakit.schema import Sample
 from datakit.shards import ShardReader, sample_from_row
 
@@ -17,25 +18,26 @@ __all__ = ["iter_samples", "read_sample"]
 
 
 def _manifest_rows(manifest_path: str | Path) -> tuple[str, list[dict]]:
-    """(the dataset root its rows' shard paths are relative to, the rows)."""
-    table = read_manifest(manifest_path)
-    return location_parent(resolve_manifest(manifest_path)), table.to_pylist()
+    """(the dataset root of each row, the rows): a manifest's own folder, or a mixture row's ``root`` resolved
+    against the mixture's location exactly as the stream resolves it (``mixture.resolve_root``)."""
+    location = resolve_manifest(manifest_path)
+    rows = read_manifest(manifest_path).to_pylist()
+    own = location_parent(location)
+    return [resolve_root(r["root"], location) if r.get("root") else own for r in rows], rows
 
 
 def iter_samples(manifest_path: str | Path) -> Iterator[Sample]:
     """Yield ``Sample``s in manifest order (opens each shard root once)."""
-    root, rows = _manifest_rows(manifest_path)
+    roots, rows = _manifest_rows(manifest_path)
     readers: dict[str, ShardReader] = {}
-    for row in rows:
-        r = row.get("root") or root
+    for r, row in zip(roots, rows):
         reader = readers.get(r) or readers.setdefault(r, ShardReader(r))
         yield sample_from_row(reader, row)
 
 
 def read_sample(manifest_path: str | Path, row_index: int) -> Sample:
     """Read the sample of one manifest row."""
-    root, rows = _manifest_rows(manifest_path)
+    roots, rows = _manifest_rows(manifest_path)
     if not 0 <= row_index < len(rows):
         raise IndexError(f"{manifest_path}: row {row_index} out of range (manifest has {len(rows)} rows)")
-    row = rows[row_index]
-    return sample_from_row(ShardReader(row.get("root") or root), row)
+    return sample_from_row(ShardReader(roots[row_index]), rows[row_index])

@@ -109,6 +109,13 @@ def test_relative_roots_resolve_against_the_mixture_location(uploaded, s3_env) -
         _take(PointMapStream(absolute, **kw), 2),
         _take(PointMapStream(uploaded["url"] + "/rel.parquet", **kw), 2),
     )
+    # iter_samples resolves the relative roots the same way
+    import numpy as np
+
+    from datakit import iter_samples
+
+    for a, b in zip(iter_samples(absolute), iter_samples(uploaded["url"] + "/rel.parquet"), strict=True):
+        assert a.meta == b.meta and np.array_equal(a.points, b.points) and np.array_equal(a.image, b.image)
 
 
 def test_missing_shard_object_is_named_by_verify_and_skipped_by_the_stream(uploaded, s3_env, caplog) -> None:
