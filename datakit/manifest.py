@@ -14,6 +14,9 @@ from __future__ import annotations
 
 import io
 import json
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +26,7 @@ import pyarrow.parquet as pq
 
 from datakit.schema import Sample
 from datakit.shards import POINTS_DTYPE, StoredSample
-from datakit.storage import Store, is_url, join_location, split_location
+from datakit.storage import Store, StoreError, is_url, join_location, split_location
 
 MANIFEST_FORMAT_VERSION = "1"
 MANIFEST_FILE = "manifest.parquet"
@@ -127,20 +130,61 @@ def write_table_at(location: str | Path, table: pa.Table) -> str | Path:
     return location if is_url(location) else Path(location)
 
 
-def read_table_at(location: str | Path, columns: list[str] | None = None) -> pa.Table:
+PARQUET_EXPECTED = "a parquet manifest or mixture (the output of `datakit convert` or `datakit mix`)"
+
+
+def _describe_file(path: str) -> str:
+    """What a local file that pyarrow cannot read looks like (size, text or binary, its first bytes)."""
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as f:
+            head = f.read(64)
+    except OSError as exc:
+        return f"unreadable ({exc.strerror or exc})"
+    if size == 0:
+        return "an empty file"
+    if head.startswith(b"PAR1"):
+        return f"a damaged or truncated parquet file ({size} bytes)"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return f"a binary file of {size} bytes starting {head[:8]!r}"
+    first = text.strip().splitlines()[0][:40] if text.strip() else ""
+    return f"a text file of {size} bytes starting {first!r}"
+
+
+@contextmanager
+def _as_parquet(location: str | Path, expected: str) -> Iterator[None]:
+    """A file that is not parquet is named and described ("a text file of 5 bytes starting 'hello'"), never just
+    pyarrow's "Parquet file size is 5 bytes"; a missing file or an object-store error passes through."""
+    try:
+        yield
+    except (FileNotFoundError, StoreError):
+        raise
+    except (pa.ArrowInvalid, OSError) as exc:
+        p = str(location)
+        what = _describe_file(p) if not is_url(p) else f"unreadable as parquet ({exc})"
+        raise ValueError(f"{p}: {what}, not parquet; expected {expected}") from None
+
+
+def read_table_at(
+    location: str | Path, columns: list[str] | None = None, expected: str = PARQUET_EXPECTED
+) -> pa.Table:
     """Read a parquet file from a path or URL (a URL is fetched whole, through ``datakit.storage``)."""
-    if not is_url(location):
-        return pq.read_table(str(location), columns=columns)
-    store, key = split_location(location)
-    return pq.read_table(pa.BufferReader(store.read_bytes(key)), columns=columns)
+    with _as_parquet(location, expected):
+        if not is_url(location):
+            return pq.read_table(str(location), columns=columns)
+        store, key = split_location(location)
+        return pq.read_table(pa.BufferReader(store.read_bytes(key)), columns=columns)
 
 
-def read_schema_at(location: str | Path) -> pa.Schema:
+def read_schema_at(location: str | Path, expected: str = PARQUET_EXPECTED) -> pa.Schema:
     """A parquet file's schema (with metadata) from a path or URL: from a URL only the footer is fetched."""
-    if not is_url(location):
-        return pq.read_schema(str(location))
-    store, key = split_location(location)
-    return pq.read_schema(pa.PythonFile(StoreFile(store, key), mode="r"))
+    with _as_parquet(location, expected):
+        if not is_url(location):
+            return pq.read_schema(str(location))
+        store, key = split_location(location)
+        return pq.read_schema(pa.PythonFile(StoreFile(store, key), mode="r"))
 
 
 class StoreFile(io.RawIOBase):

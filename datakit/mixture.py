@@ -41,6 +41,7 @@ import pyarrow.parquet as pq
 from datakit.fields import FieldError, Rule, check_value
 from datakit.manifest import (
     MANIFEST_FILE,
+    PARQUET_EXPECTED,
     StoreFile,
     location_parent,
     read_manifest,
@@ -48,7 +49,7 @@ from datakit.manifest import (
     read_table_at,
     write_table_at,
 )
-from datakit.storage import StoreError, is_url, join_location, open_store, split_location
+from datakit.storage import is_url, join_location, open_store, split_location
 
 MIXTURE_FORMAT_VERSION = "1"
 MIXTURE_META_KEY = b"mixture"
@@ -344,40 +345,9 @@ def build_mixture(
 # --- reading ----------------------------------------------------------------------------------------------------
 
 
-PARQUET_EXPECTED = "a parquet manifest or mixture (the output of `datakit convert` or `datakit mix`)"
-
-
-def _describe_file(path: str) -> str:
-    """What a local file that pyarrow cannot read looks like (size, text or binary, its first bytes)."""
-    try:
-        size = os.path.getsize(path)
-        with open(path, "rb") as f:
-            head = f.read(64)
-    except OSError as exc:
-        return f"unreadable ({exc.strerror or exc})"
-    if size == 0:
-        return "an empty file"
-    if head.startswith(b"PAR1"):
-        return f"a damaged or truncated parquet file ({size} bytes)"
-    try:
-        text = head.decode("utf-8")
-    except UnicodeDecodeError:
-        return f"a binary file of {size} bytes starting {head[:8]!r}"
-    first = text.strip().splitlines()[0][:40] if text.strip() else ""
-    return f"a text file of {size} bytes starting {first!r}"
-
-
 def read_parquet_schema(path: str | Path, expected: str = PARQUET_EXPECTED) -> pa.Schema:
-    """The schema of a parquet file; a file that is not parquet is named and described ("a text file of 5 bytes
-    starting 'hello'"), never just pyarrow's "Parquet file size is 5 bytes"."""
-    p = str(path)
-    try:
-        return read_schema_at(p)
-    except (FileNotFoundError, StoreError):
-        raise
-    except (pa.ArrowInvalid, OSError) as exc:
-        what = _describe_file(p) if "://" not in p else f"unreadable as parquet ({exc})"
-        raise ValueError(f"{p}: {what}, not parquet; expected {expected}") from None
+    """The schema of a parquet file; a file that is not parquet is named and described (``read_schema_at``)."""
+    return read_schema_at(path, expected)
 
 
 def mixture_metadata(path: str | Path, schema: pa.Schema | None = None) -> dict[str, Any]:

@@ -176,3 +176,14 @@ def test_eval_parquet_that_is_no_manifest(world, tmp_path, capsys) -> None:
     argv = ["eval", "--checkpoint", str(world["good"]), "--mixture", str(other), "--out", str(tmp_path / "r")]
     _fails(argv + ["--quiet"], capsys, str(other), "not a manifest or mixture", "lacks columns")
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("command", ["inspect", "verify", "preview"])
+def test_datakit_describes_a_non_parquet_manifest(world, tmp_path, capsys, command) -> None:
+    """The description lives in the one parquet reader (datakit.manifest), so every datakit command gets it."""
+    from datakit.cli import main as datakit_main
+
+    argv = [command, str(world["np"])] + (["--out", str(tmp_path / "p.png")] if command == "preview" else [])
+    datakit_main(argv)
+    out = capsys.readouterr()
+    assert "a text file of 5 bytes starting 'hello'" in out.err + out.out
