@@ -381,14 +381,14 @@ class TrainStep:
     def __init__(self, model, dev: torch.device, bf16: bool, compile: bool = False) -> None:
         from pointdit.ema import EMA
         from pointdit.flow import FlowConfig
-        from pointdit.train import FlowLoss
+        from pointdit.train import FlowLoss, build_optimizer
 
         self.model, self.dev, self.bf16 = model, dev, bf16
         self.loss_module = FlowLoss(model, FlowConfig())
         self.forward = torch.compile(self.loss_module) if compile else self.loss_module
         named = model.trainable_named_parameters()
         self.params = [p for _, p in named]
-        self.opt = torch.optim.AdamW(self.params, lr=1e-4, betas=(0.9, 0.95), weight_decay=0.0, fused=False)
+        self.opt = build_optimizer(self.params, (0.9, 0.95), 0.0, lr=1e-4)  # the trainer's (fused on CUDA)
         self.ema1, self.ema2 = EMA(named, 0.9999), EMA(named, 0.9996)
         self.step_index = 0
         self.on_device: dict[str, Any] | None = None  # the last batch after to_device (HostReadCounter)
@@ -532,7 +532,7 @@ def bench_train(
             setup_s=round(time.perf_counter() - t_setup - dt, 1),
         )
         counter = HostReadCounter()
-        # Adam's "step" counts stay on the host under CUDA too (not capturable, not fused): not tracked
+        # Adam's "step" counts: host scalars on the CPU path, device tensors read on the device when fused: not tracked
         counter.track(model, hb, [v for st in step.opt.state.values() for k, v in st.items() if k != "step"])
         with cuda_sync_counter() as syncs:
             for _ in range(2):

@@ -124,6 +124,16 @@ def build_stream(cfg: TrainConfig, info: DistInfo, train: bool = True):
     )
 
 
+def build_optimizer(
+    params: list[torch.Tensor], betas: tuple[float, float], weight_decay: float, lr: float = 0.0
+) -> torch.optim.Optimizer:
+    """The trainer's AdamW (``pipelines/gpu_check`` times the same one): the fused kernel on CUDA, one launch for
+    all parameters instead of a multi-tensor loop; the CPU keeps the reference implementation, whose results the
+    exact-resume tests pin."""
+    on_cuda = bool(params) and params[0].device.type == "cuda"
+    return torch.optim.AdamW(params, lr=lr, betas=betas, weight_decay=weight_decay, fused=on_cuda)
+
+
 def build_model_from_config(cfg: TrainConfig, device: torch.device | str | None = None) -> PointDiT:
     overrides = dict(cfg.model.overrides)
     allow_random = bool(overrides.pop("allow_random_encoder", False))
@@ -168,12 +178,7 @@ def build_state(cfg: TrainConfig, info: DistInfo, resume: bool = False) -> tuple
     # Optimizer and EMAs after wrapping: fully_shard replaces the parameters (DDP and one process keep them).
     named = model.trainable_named_parameters()
     params = [p for _, p in named]
-    # The fused kernel on CUDA (one launch for all parameters instead of a multi-tensor loop); the CPU keeps the
-    # reference implementation, whose results the exact-resume tests pin.
-    on_cuda = bool(params) and params[0].device.type == "cuda"
-    optimizer = torch.optim.AdamW(
-        params, lr=0.0, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay, fused=on_cuda
-    )
+    optimizer = build_optimizer(params, tuple(cfg.optim.betas), cfg.optim.weight_decay)
     state = TrainState(
         model=ModelPart(model, root, FlowLoss.PREFIX),
         optimizer=OptimizerPart(optimizer, root, tuple(FlowLoss.PREFIX + n for n, _ in named)),
