@@ -33,6 +33,8 @@ if TYPE_CHECKING:
         save_png,
         text_size,
     )
+    from datakit.processes import pid_alive
+    from datakit.processes import start_time as process_start_time
     from datakit.samples import iter_samples, read_sample
     from datakit.schema import Sample
     from datakit.seeding import seed_sequence, seeded_rng, torch_seed
@@ -67,6 +69,8 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     # where bytes live
     "Store": ("datakit.storage", "Store"),
     "open_store": ("datakit.storage", "open_store"),
+    "pid_alive": ("datakit.processes", "pid_alive"),
+    "process_start_time": ("datakit.processes", "start_time"),
     "publish_shard": ("datakit.storage", "publish_shard"),
     # the one atomic write and its temporary-name scheme (.tmp-<pid>-<uuid>-<name>)
     "atomic_write": ("datakit.storage", "atomic_write"),
@@ -124,6 +128,8 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "manifest_metadata",
     "open_store",
     "parse_temp_name",
+    "pid_alive",
+    "process_start_time",
     "publish_shard",
     "put_text",
     "read_manifest",

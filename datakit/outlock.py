@@ -26,6 +26,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from datakit.processes import pid_alive
 from datakit.storage import Store, is_url, open_store
 
 LOCK_NAME = ".writer.lock"
@@ -53,16 +54,6 @@ def describe_holder(raw: bytes | str) -> str:
         return f"pid {h['pid']} on host {h['host']} since {h['started']} ({h.get('command', '?')})"
     except (ValueError, KeyError, TypeError):
         return "an unknown process (the lock holds no readable holder record)"
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # exists, owned by someone else
-        return True
-    return True
 
 
 @contextmanager
@@ -133,7 +124,7 @@ def _stale_here(raw: bytes) -> bool:
     """True when the lock names a process on this host that no longer exists."""
     try:
         h = json.loads(raw)
-        return h["host"] == socket.gethostname() and not _pid_alive(int(h["pid"]))
+        return h["host"] == socket.gethostname() and not pid_alive(int(h["pid"]))
     except (ValueError, KeyError, TypeError):
         return False
 

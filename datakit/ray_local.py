@@ -28,6 +28,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from datakit.processes import start_ticks
+
 LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 _watchdog: subprocess.Popen | None = None
 
@@ -98,12 +100,7 @@ def shutdown_local() -> None:
 
 
 # -- processes ------------------------------------------------------------------------------------------------
-def _start_time(pid: int) -> int | None:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    return int(stat.rsplit(")", 1)[1].split()[19])  # field 22: start time in clock ticks since boot
+_start_time = start_ticks  # (pid, start) pairs identify the session's processes across PID reuse
 
 
 def _descendants(root: int) -> list[tuple[int, int]]:

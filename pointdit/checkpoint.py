@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from datakit import atomic_write, parse_temp_name, temp_path
+from datakit import atomic_write, parse_temp_name, pid_alive, temp_path
+from datakit import process_start_time as start_time
 
 STEP_RE = re.compile(r"^step_(\d{8})\.pt$")
 REQUIRED_KEYS = ("model", "ema1", "ema2", "optimizer", "step", "loader", "rng", "config")
@@ -91,29 +92,10 @@ def _writer_alive(pid: int, written_at: float) -> bool:
     file was last written (Linux: /proc start times); without /proc a live PID is given the benefit."""
     if pid == os.getpid():
         return False  # this process is starting up, not saving: its own leftovers are stale
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+    if not pid_alive(pid):
         return False
-    except PermissionError:
-        pass  # alive, owned by another user
-    started = _process_start_time(pid)
+    started = start_time(pid)
     return started is None or started <= written_at + 1.0  # 1 s of slack for clock-tick granularity
-
-
-def _process_start_time(pid: int) -> float | None:
-    """Epoch seconds at which ``pid`` started: boot time + field 22 of /proc/PID/stat (clock ticks)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-        boot = next(
-            float(line.split()[1])
-            for line in Path("/proc/stat").read_text().splitlines()
-            if line.startswith("btime")
-        )
-        ticks = int(stat.rsplit(")", 1)[1].split()[19])  # after "pid (comm)": field 3 is index 0
-        return boot + ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError, StopIteration):
-        return None
 
 
 def _is_checkpoint_name(name: str) -> bool:
