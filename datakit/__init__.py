@@ -12,18 +12,23 @@ import-graph test; ``_EXPORTS`` is what runs (a test keeps the two equal).
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from datakit.exports import lazy_exports
 
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:
-    from datakit.augment import DEFAULT_TRAIN_PRESET, PRESETS, AugmentConfig
-    from datakit.augment import augment as augment_sample
     from datakit.cli import run_cli
+    from datakit.exports import lazy_exports
     from datakit.fields import FieldError, Rule, build_dataclass, check_dataclass, checked, coerce_value
-    from datakit.manifest import manifest_metadata, read_manifest
-    from datakit.mixture import MixtureSpec, load_spec, read_parquet_schema
+    from datakit.format.manifest import manifest_metadata, read_manifest
+    from datakit.format.shards import ShardCache, ShardReader, decode_mask, encode_mask, sample_from_row
+    from datakit.load.augment import DEFAULT_TRAIN_PRESET, PRESETS, AugmentConfig
+    from datakit.load.augment import augment as augment_sample
+    from datakit.load.mixture import MixtureSpec, load_spec, read_parquet_schema
+    from datakit.load.samples import iter_samples, read_sample
+    from datakit.load.stream import PointMapStream
     from datakit.pictures import (
         colorize,
         depth_colormap,
@@ -35,47 +40,44 @@ if TYPE_CHECKING:
     )
     from datakit.processes import pid_alive
     from datakit.processes import start_time as process_start_time
-    from datakit.samples import iter_samples, read_sample
     from datakit.schema import Sample
     from datakit.seeding import seed_sequence, seeded_rng, torch_seed
-    from datakit.shards import ShardCache, ShardReader, decode_mask, encode_mask, sample_from_row
-    from datakit.storage import Store, atomic_write, open_store, parse_temp_name, publish_shard, temp_path
-    from datakit.stream import PointMapStream
+    from datakit.store.core import Store, atomic_write, open_store, parse_temp_name, publish_shard, temp_path
 
-# public name -> (module, attribute). ``augment_sample`` is ``datakit.augment.augment`` under a name of its own:
-# importing the submodule ``datakit.augment`` binds that module to the package attribute ``augment``.
+# public name -> (module, attribute). ``augment_sample`` is ``datakit.load.augment.augment`` under a name of its own:
+# importing the submodule ``datakit.load.augment`` binds that module to the package attribute ``augment``.
 _EXPORTS: dict[str, tuple[str, str]] = {
     # the stream and its augmentation
-    "PointMapStream": ("datakit.stream", "PointMapStream"),
-    "AugmentConfig": ("datakit.augment", "AugmentConfig"),
-    "PRESETS": ("datakit.augment", "PRESETS"),
-    "DEFAULT_TRAIN_PRESET": ("datakit.augment", "DEFAULT_TRAIN_PRESET"),
-    "augment_sample": ("datakit.augment", "augment"),
+    "PointMapStream": ("datakit.load.stream", "PointMapStream"),
+    "AugmentConfig": ("datakit.load.augment", "AugmentConfig"),
+    "PRESETS": ("datakit.load.augment", "PRESETS"),
+    "DEFAULT_TRAIN_PRESET": ("datakit.load.augment", "DEFAULT_TRAIN_PRESET"),
+    "augment_sample": ("datakit.load.augment", "augment"),
     # datasets and mixtures
-    "MixtureSpec": ("datakit.mixture", "MixtureSpec"),
-    "load_spec": ("datakit.mixture", "load_spec"),
-    "read_parquet_schema": ("datakit.mixture", "read_parquet_schema"),
-    "read_manifest": ("datakit.manifest", "read_manifest"),
-    "manifest_metadata": ("datakit.manifest", "manifest_metadata"),
+    "MixtureSpec": ("datakit.load.mixture", "MixtureSpec"),
+    "load_spec": ("datakit.load.mixture", "load_spec"),
+    "read_parquet_schema": ("datakit.load.mixture", "read_parquet_schema"),
+    "read_manifest": ("datakit.format.manifest", "read_manifest"),
+    "manifest_metadata": ("datakit.format.manifest", "manifest_metadata"),
     # samples and the one shard reader
     "Sample": ("datakit.schema", "Sample"),
-    "read_sample": ("datakit.samples", "read_sample"),
-    "iter_samples": ("datakit.samples", "iter_samples"),
-    "ShardReader": ("datakit.shards", "ShardReader"),
-    "ShardCache": ("datakit.shards", "ShardCache"),
-    "sample_from_row": ("datakit.shards", "sample_from_row"),
-    "encode_mask": ("datakit.shards", "encode_mask"),
-    "decode_mask": ("datakit.shards", "decode_mask"),
+    "read_sample": ("datakit.load.samples", "read_sample"),
+    "iter_samples": ("datakit.load.samples", "iter_samples"),
+    "ShardReader": ("datakit.format.shards", "ShardReader"),
+    "ShardCache": ("datakit.format.shards", "ShardCache"),
+    "sample_from_row": ("datakit.format.shards", "sample_from_row"),
+    "encode_mask": ("datakit.format.shards", "encode_mask"),
+    "decode_mask": ("datakit.format.shards", "decode_mask"),
     # where bytes live
-    "Store": ("datakit.storage", "Store"),
-    "open_store": ("datakit.storage", "open_store"),
+    "Store": ("datakit.store.core", "Store"),
+    "open_store": ("datakit.store.core", "open_store"),
     "pid_alive": ("datakit.processes", "pid_alive"),
     "process_start_time": ("datakit.processes", "start_time"),
-    "publish_shard": ("datakit.storage", "publish_shard"),
+    "publish_shard": ("datakit.store.core", "publish_shard"),
     # the one atomic write and its temporary-name scheme (.tmp-<pid>-<uuid>-<name>)
-    "atomic_write": ("datakit.storage", "atomic_write"),
-    "temp_path": ("datakit.storage", "temp_path"),
-    "parse_temp_name": ("datakit.storage", "parse_temp_name"),
+    "atomic_write": ("datakit.store.core", "atomic_write"),
+    "temp_path": ("datakit.store.core", "temp_path"),
+    "parse_temp_name": ("datakit.store.core", "parse_temp_name"),
     # pictures: the one colour map and text style
     "colorize": ("datakit.pictures", "colorize"),
     "depth_colormap": ("datakit.pictures", "depth_colormap"),
@@ -95,6 +97,8 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "coerce_value": ("datakit.fields", "coerce_value"),
     "build_dataclass": ("datakit.fields", "build_dataclass"),
     "check_dataclass": ("datakit.fields", "check_dataclass"),
+    # the lazy face every layer package uses (pointdit's too)
+    "lazy_exports": ("datakit.exports", "lazy_exports"),
     # the command line's error handling, shared by the `pointdit` command
     "run_cli": ("datakit.cli", "run_cli"),
 }
@@ -124,6 +128,7 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "iter_samples",
     "label_band",
     "label_tile",
+    "lazy_exports",
     "load_spec",
     "manifest_metadata",
     "open_store",
@@ -147,15 +152,4 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
 ]
 
 
-def __getattr__(name: str) -> Any:
-    try:
-        module, attr = _EXPORTS[name]
-    except KeyError:
-        raise AttributeError(f"module 'datakit' has no attribute {name!r}") from None
-    value = getattr(importlib.import_module(module), attr)
-    globals()[name] = value  # resolved once
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -36,7 +36,7 @@ def _parse_kv(pairs: list[str]) -> dict[str, str]:
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
-    from datakit.convert import ConvertConfig, convert
+    from datakit.convert.engine import ConvertConfig, convert
 
     cfg = ConvertConfig(
         source=args.name,
@@ -67,7 +67,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_unlock(args: argparse.Namespace) -> int:
-    from datakit.outlock import break_lock
+    from datakit.store.lock import break_lock
 
     print(break_lock(args.out))
     return 0
@@ -152,7 +152,7 @@ def sources_markdown(sources) -> str:
 
 
 def _cmd_mix(args: argparse.Namespace) -> int:
-    from datakit.mixture import build_mixture, summarize_mixture
+    from datakit.load.mixture import build_mixture, summarize_mixture
 
     path = build_mixture(args.spec, args.root, args.out, allow_missing=args.allow_missing)
     print(summarize_mixture(path))
@@ -240,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     """Parse, dispatch to the sub-command, and turn expected errors into one clear line and exit code 2."""
-    from datakit.storage import StoreError  # object-store errors name bucket and key: one line too
+    from datakit.store.core import StoreError  # object-store errors name bucket and key: one line too
 
     args = parser.parse_args(argv)
     try:

@@ -10,7 +10,7 @@ Both sides declare what a value may be once, beside the field, and this module e
 * the trainer's, predictor's and evaluator's configs (YAML files and ``--set section.field=value``):
   ``every: int = checked(10, ge=1)``, read by ``build_dataclass`` / ``coerce_value`` and re-checked (and
   normalised) in place by ``check_dataclass``;
-* the mixture specs (``manifests/*.yaml``, ``datakit.mixture``), checked value by value with ``check_value``.
+* the mixture specs (``manifests/*.yaml``, ``datakit.load.mixture``), checked value by value with ``check_value``.
 
 Every refusal has one wording, ``<where>=<value>: expected <what is allowed>``
 (``run.checkpoint_every=0: expected an integer >= 1``, ``procedural: option depth_scale='-1': expected a

@@ -1,7 +1,7 @@
 """Summaries, verification and preview pictures of converted datasets (and mixtures).
 
 ``summarize`` reads only parquet files (fast on millions of rows); ``verify`` opens every sample through
-``datakit.shards.ShardReader`` (so every stored chunk's crc32c is checked, points must decode finite, and a
+``datakit.format.shards.ShardReader`` (so every stored chunk's crc32c is checked, points must decode finite, and a
 shard path outside the dataset root is refused) and fails loudly on anything wrong; ``preview_grid`` draws, per sample, RGB | depth colour map | point map as RGB |
 valid/sky mask, because a person checks geometry faster by looking than by reading numbers.
 """
@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from datakit import manifest as mf
-from datakit.mixture import resolve_root
+from datakit.convert.publish import loc, out_location
+from datakit.format import manifest as mf
+from datakit.format.shards import ShardReader, sample_from_row
+from datakit.load.mixture import resolve_root
 from datakit.pictures import depth_colormap, label_tile
-from datakit.publish import loc, out_location
 from datakit.schema import Sample
-from datakit.shards import ShardReader, sample_from_row
-from datakit.storage import is_url
+from datakit.store.core import is_url
 
 # --- summaries ----------------------------------------------------------------------------------------------
 
@@ -31,7 +31,7 @@ def summarize(out: str | Path) -> str:
     if str(path).endswith(".parquet") and (is_url(path) or Path(path).is_file()):
         table = mf.read_manifest(path)
         if "weight" in table.column_names:
-            from datakit.mixture import summarize_mixture
+            from datakit.load.mixture import summarize_mixture
 
             return summarize_mixture(path)
         return _summarize_table(table, str(path).rsplit("/", 1)[-1])

@@ -9,7 +9,7 @@ Keys are ints or strings. An int is used as it is (masked to 64 bits, so a negat
 complement); a string is replaced by the 64-bit BLAKE2b hash of its UTF-8 bytes, so that sample ids do not
 collide (a 32-bit CRC would: millions of ids give many pairs). The words go to NumPy's ``SeedSequence``
 unchanged, which is why the stream's integer-keyed sequence is the same as before this module existed
-(``datakit.sequence.SEQUENCE_VERSION`` 1). ``SeedSequence`` zero-pads its entropy and splits ints wider than
+(``datakit.load.sequence.SEQUENCE_VERSION`` 1). ``SeedSequence`` zero-pads its entropy and splits ints wider than
 32 bits into words, so ``(1,)`` and ``(1, 0)``, or ``(2**32,)`` and ``(0, 1)``, give the same stream: make the
 first key a tag naming the purpose (a string, or one of the stream's integer tags) and give each tag a fixed
 number of keys.

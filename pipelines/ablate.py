@@ -37,9 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from pipelines.demo import DemoConfig, run
-    from pointdit.evaluate import EvalConfig, run_evaluation
-    from pointdit.train import train
-    from pointdit.train_config import load_config
+    from pointdit.evaluate.runner import EvalConfig, run_evaluation
+    from pointdit.train.config import load_config
+    from pointdit.train.trainer import train
 
     demo = Path(args.demo_out)
     if not (demo / "mixture.parquet").exists() or not (demo / "shards" / "procedural_eval").exists():

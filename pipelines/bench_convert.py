@@ -61,7 +61,7 @@ def _warm(ray, workers: int) -> None:
 
         import zarr  # noqa: F401
 
-        import datakit.convert  # noqa: F401
+        import datakit.convert.engine  # noqa: F401
         import datakit.sources.procedural  # noqa: F401
 
         time.sleep(0.2)  # hold the CPU so the next call lands on another worker
@@ -86,9 +86,9 @@ def main(argv: list[str] | None = None) -> None:
 
     import ray
 
-    from datakit.convert import ConvertConfig, convert, plan_shards
-    from datakit.ray_local import init_local, shutdown_local
-    from datakit.shards import write_shard
+    from datakit.convert.engine import ConvertConfig, convert, plan_shards
+    from datakit.convert.ray_local import init_local, shutdown_local
+    from datakit.format.shards import write_shard
     from datakit.sources import get_source
     from datakit.synth import SynthConfig, write_raw
 

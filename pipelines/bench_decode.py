@@ -25,7 +25,7 @@ import numpy as np
 
 def _chunks(root: Path, shard: str, group: str) -> list[tuple[object, list[bytes | None]]]:
     """Per array (image, points, mask) of one group: its ``DirectArray`` and every sample's chunk bytes."""
-    from datakit.shards import ShardReader
+    from datakit.format.shards import ShardReader
 
     arrays = ShardReader(root).arrays(shard, group)
     out = []
@@ -69,8 +69,8 @@ def _decode_times(chunks, reader, shard: str, group: str, reps: int) -> dict[str
 def _encode_times(samples, points_dtype: str, reps: int) -> dict[str, float]:
     from numcodecs import Zstd
 
-    from datakit import shards as sh
-    from datakit.shard_codecs import encode_image, encode_points
+    from datakit.format import shards as sh
+    from datakit.format.shard_codecs import encode_image, encode_points
 
     n = len(samples)
     pts = [s.points.astype(points_dtype)[None] for s in samples]
@@ -91,7 +91,7 @@ def _stored(root: Path) -> dict[str, int]:
 
 
 def bench_size(tmp: Path, size: int, n: int, rounds: int, points_dtype: str) -> None:
-    from datakit.shards import ShardReader, group_name, write_shard
+    from datakit.format.shards import ShardReader, group_name, write_shard
     from datakit.sources import get_source
     from datakit.synth import SynthConfig, write_raw
     from tests.fixtures.shards import write_v1_shard  # format 1 is no longer written by datakit

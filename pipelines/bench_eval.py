@@ -4,10 +4,10 @@ For one 512 x 512 scene (a slanted wavy wall, a nearer box and a sphere, 10 % ra
 band, so the mask has holes and BF1 has edges in all four directions) and several predictions, it times
 
 * formulas: Rel^p, delta1^p, Rel^d, delta1^d and Depth Pro's BF1 on the already aligned prediction (the pure
-  functions of ``pointdit.metrics`` on the valid pixels' float64 values; the cheapest honest baseline);
+  functions of ``pointdit.evaluate.metrics`` on the valid pixels' float64 values; the cheapest honest baseline);
 * alignment: the 64 x 64 sample set and both anchor searches (points, depth) on those float64 values;
 * evaluate_sample: the whole per-image evaluation from the evaluator's float32 tensors (input checks, float64
-  conversion, alignment, formulas, BF1), as ``pointdit.evaluate`` calls it,
+  conversion, alignment, formulas, BF1), as ``pointdit.evaluate.runner`` calls it,
 
 and prints milliseconds per image and the ratio whole / formulas. Predictions: a good one (the ground truth under
 an affine map with 3 % per-pixel noise and a smooth distortion) and unrelated ones (what an untrained model or a
@@ -32,8 +32,8 @@ from collections.abc import Callable  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from pointdit import metrics as M  # noqa: E402
-from pointdit.alignment import align_depth, align_points, lowres_samples  # noqa: E402
+from pointdit.evaluate import metrics as M  # noqa: E402
+from pointdit.evaluate.alignment import align_depth, align_points, lowres_samples  # noqa: E402
 
 
 def scene(size: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -84,7 +84,7 @@ def _parse_hw(text: str) -> tuple[int, int]:
 
 def prepare(out: Path, hw: tuple[int, int], n: int, seed: int = 0) -> Path:
     """Render ``n`` procedural scenes at ``hw`` and convert them (reused when already there)."""
-    from datakit.convert import ConvertConfig, convert
+    from datakit.convert.engine import ConvertConfig, convert
     from datakit.synth import SynthConfig, write_raw
 
     ds = out / f"procedural_{hw[0]}x{hw[1]}_n{n}"

@@ -143,8 +143,8 @@ def run(cfg: DemoConfig) -> Path:
     }
     st = Stage(out, "train", train_settings)
     if not st.done():
-        from pointdit.train import train
-        from pointdit.train_config import load_config
+        from pointdit.train.config import load_config
+        from pointdit.train.trainer import train
 
         shutil.rmtree(run_dir, ignore_errors=True)
         overrides = [
@@ -172,7 +172,7 @@ def run(cfg: DemoConfig) -> Path:
     eval_dir = out / "eval"
     st = Stage(out, "eval", {"train": Stage(out, "train", train_settings).key, "steps": cfg.eval_steps})
     if not st.done():
-        from pointdit.evaluate import EvalConfig, run_evaluation
+        from pointdit.evaluate.runner import EvalConfig, run_evaluation
 
         shutil.rmtree(eval_dir, ignore_errors=True)
         _say(

@@ -286,10 +286,10 @@ def _device_kw(kwargs: dict) -> str | None:
 
 @contextmanager
 def trainer_read_counter() -> Iterator[HostReadCounter]:
-    """A ``HostReadCounter`` over ``pointdit.train.train`` calls made inside the block: the model, each batch
+    """A ``HostReadCounter`` over ``pointdit.train.trainer.train`` calls made inside the block: the model, each batch
     after ``to_device`` and each step's noise are tracked as device tensors, and ``counter.step`` is the
     trainer's step (1-based: it advances as each batch reaches the device)."""
-    import pointdit.train as train_mod
+    import pointdit.train.trainer as train_mod
 
     counter = HostReadCounter()
     orig = train_mod.to_device, train_mod.draw_time_and_noise, train_mod.build_model_from_config
@@ -376,12 +376,12 @@ def host_batch(batch: int, res: int, pin: bool, seed: int = 0) -> dict[str, Any]
 
 
 class TrainStep:
-    """The loop body of ``pointdit.train._train`` without logging, on a fixed host batch per call."""
+    """The loop body of ``pointdit.train.trainer._train`` without logging, on a fixed host batch per call."""
 
     def __init__(self, model, dev: torch.device, bf16: bool, compile: bool = False) -> None:
-        from pointdit.ema import EMA
-        from pointdit.flow import FlowConfig
-        from pointdit.train import FlowLoss, build_optimizer
+        from pointdit.model.flow import FlowConfig
+        from pointdit.train.ema import EMA
+        from pointdit.train.trainer import FlowLoss, build_optimizer
 
         self.model, self.dev, self.bf16 = model, dev, bf16
         self.loss_module = FlowLoss(model, FlowConfig())
@@ -394,10 +394,10 @@ class TrainStep:
         self.on_device: dict[str, Any] | None = None  # the last batch after to_device (HostReadCounter)
 
     def __call__(self, batch: dict[str, Any]) -> torch.Tensor:
-        from pointdit.batch import to_device
-        from pointdit.flow import camera_in_normalized_frame
-        from pointdit.normalize import normalize_points
-        from pointdit.train import draw_time_and_noise
+        from pointdit.model.flow import camera_in_normalized_frame
+        from pointdit.model.normalize import normalize_points
+        from pointdit.train.batch import to_device
+        from pointdit.train.trainer import draw_time_and_noise
 
         self.on_device = on = to_device(batch, self.dev)
         norm = normalize_points(on["points"], on["valid"], on["sky"])
@@ -430,8 +430,8 @@ class TrainStep:
 
 def build(name: str, res: int, dev: torch.device):
     """A PointDiT on ``dev`` (random weights; the DINOv3 encoder from its config, built on the device)."""
-    from pointdit.configs import get_config
-    from pointdit.model import build_model
+    from pointdit.model.configs import get_config
+    from pointdit.model.network import build_model
 
     overrides: dict[str, Any] = {"resolution": res}
     if name == "tiny":
@@ -471,7 +471,7 @@ def bench_train(
     batch: int | None = None,
 ) -> dict[str, Any]:
     """Largest batch, samples/s, TFLOP/s, MFU, peak memory and host syncs per step of one configuration."""
-    from pointdit.model import flops_breakdown
+    from pointdit.model.network import flops_breakdown
 
     model.set_resolution(res)
     model.train()
@@ -638,8 +638,8 @@ def bench_latency(
     model, name: str, res: int, dev: torch.device, bf16: bool, runs: int
 ) -> list[dict[str, Any]]:
     """Median (and p90) ms of ``flow.sample`` at batch 1, encoder included, for 1 and 4 Euler steps."""
-    from pointdit.batch import image_to_float
-    from pointdit.flow import sample
+    from pointdit.model.flow import sample
+    from pointdit.train.batch import image_to_float
 
     model.set_resolution(res)
     model.eval()
@@ -685,7 +685,7 @@ def bench_latency(
 
 
 def make_shards(root: Path, n: int, size: int, split: str = "train") -> Path:
-    from datakit.convert import ConvertConfig, convert
+    from datakit.convert.engine import ConvertConfig, convert
     from datakit.synth import SynthConfig, write_raw
 
     write_raw(root / "raw", SynthConfig(n=n, size=size, seed=3, split=split), progress=False)
@@ -706,9 +706,9 @@ def data_path_child(
     resolution: int,
 ) -> None:
     """The real trainer, uninterrupted vs half + resume, on deterministic settings (run as a subprocess)."""
-    import pointdit.train as train_mod
-    from pointdit import checkpoint as ckpt
-    from pointdit.train_config import load_config
+    import pointdit.train.trainer as train_mod
+    from pointdit.train import checkpoint as ckpt
+    from pointdit.train.config import load_config
 
     torch.use_deterministic_algorithms(True, warn_only=True)
     torch.backends.cudnn.benchmark = False
@@ -846,7 +846,7 @@ def bench_eval(
     model, name: str, res: int, dev: torch.device, manifest: Path, n: int, bf16: bool
 ) -> dict[str, Any]:
     """``evaluate_benchmark`` on ``n`` procedural images: 1 step, zeros init, all metrics (BF1 on)."""
-    from pointdit.evaluate import Benchmark, EvalConfig, evaluate_benchmark
+    from pointdit.evaluate.runner import Benchmark, EvalConfig, evaluate_benchmark
 
     model.set_resolution(res)
     model.eval()
@@ -886,9 +886,9 @@ def bench_predict(
     from PIL import Image
 
     import pointdit.predict as predict_mod
-    from pointdit import checkpoint as ckpt
     from pointdit.cli import main as cli_main
     from pointdit.predict import predict_image
+    from pointdit.train import checkpoint as ckpt
 
     state = {
         "model": {k: v.detach().cpu() for k, v in model.trainable_state_dict().items()},
@@ -982,7 +982,7 @@ def run(args) -> dict[str, Any]:
         "peak_bf16_tflops": args.peak,
         "peak_table_entry": label,
         "encoder_weights": RANDOM_WEIGHTS_NOTE,
-        "flop_count": "pointdit.model.flops_breakdown: 2 x MAC of matmuls and attention; train = 3 x trunk + encoder",
+        "flop_count": "pointdit.model.network.flops_breakdown: 2 x MAC of matmuls and attention; train = 3 x trunk + encoder",
         "attention": {},  # per model
         "train": [],
         "latency": [],

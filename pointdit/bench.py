@@ -1,7 +1,7 @@
 """`pointdit bench`: forward+backward throughput, peak memory and achieved TFLOP/s of a configuration; and
 ``python -m pointdit.bench``: the parameter table of every configuration against the paper's counts.
 
-Achieved TFLOP/s uses the analytic count of ``pointdit.model.flops_breakdown(...)["train"]`` (real FLOPs =
+Achieved TFLOP/s uses the analytic count of ``pointdit.model.network.flops_breakdown(...)["train"]`` (real FLOPs =
 2 x MAC of matmuls and attention): 3 x trunk (forward + backward) + the frozen encoder's forward only.
 """
 
@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import torch
 
-from pointdit.configs import config_names, get_config
-from pointdit.flow import FlowConfig, training_loss
-from pointdit.model import build_model, flops_breakdown, parameter_counts
+from pointdit.model.configs import config_names, get_config
+from pointdit.model.flow import FlowConfig, training_loss
+from pointdit.model.network import build_model, flops_breakdown, parameter_counts
 
 
 @dataclass

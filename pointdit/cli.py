@@ -7,8 +7,8 @@ import sys
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from pointdit.train import train
-    from pointdit.train_config import load_config
+    from pointdit.train.config import load_config
+    from pointdit.train.trainer import train
 
     overrides = list(args.set or [])
     if args.source:
@@ -34,7 +34,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from pointdit.evaluate import EvalConfig, run_evaluation
+    from pointdit.evaluate.runner import EvalConfig, run_evaluation
 
     cfg = EvalConfig(
         checkpoint=args.checkpoint,

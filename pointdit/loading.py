@@ -16,10 +16,10 @@ from typing import Any
 
 import torch
 
-from pointdit.checkpoint import latest_checkpoint, load_checkpoint
-from pointdit.configs import ModelConfig
-from pointdit.flow import FlowConfig
-from pointdit.model import PointDiT, build_model
+from pointdit.model.configs import ModelConfig
+from pointdit.model.flow import FlowConfig
+from pointdit.model.network import PointDiT, build_model
+from pointdit.train.checkpoint import latest_checkpoint, load_checkpoint
 
 
 def resolve_device(device: str = "auto") -> torch.device:

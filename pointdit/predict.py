@@ -13,7 +13,7 @@ over the ~8 x 8 input pixels it covers). Images are read with their EXIF orienta
 shows them); 16-bit and grey images are converted to 8-bit RGB and alpha is dropped.
 
 Sky and outliers: pixels whose normalised point has norm > 2.9 or is not finite are dropped (sky is trained
-onto the radius-3 sphere, paper Sec. 3.4; ``pointdit.normalize.filter_prediction``).
+onto the radius-3 sphere, paper Sec. 3.4; ``pointdit.model.normalize.filter_prediction``).
 
 Camera frame. The model predicts points up to an unknown scale and 3-D shift (the normalised frame: centroid
 0, mean distance 1). For the depth picture and the PLY we recover the shift and the focal length by asking
@@ -39,9 +39,9 @@ import numpy as np
 import torch
 
 from datakit import check_dataclass, checked
-from pointdit.batch import image_to_float
-from pointdit.flow import FlowConfig, sample
 from pointdit.loading import flow_config_from_state, load_model_from_checkpoint, resolve_device
+from pointdit.model.flow import FlowConfig, sample
+from pointdit.train.batch import image_to_float
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 MAX_NORM = 2.9
@@ -321,7 +321,7 @@ def predict_image(
     recovered camera), ``camera_points``, ``depth``, ``shift``, ``focal`` (input pixels, nan if the fit failed),
     ``intrinsics`` (3, 3) and the ``letterbox``.
     """
-    from pointdit.normalize import filter_prediction
+    from pointdit.model.normalize import filter_prediction
 
     device = torch.device(device)
     size = model.grid[0] * model.patch_size

@@ -11,7 +11,7 @@ import pytest
 def ray_session():
     ray = pytest.importorskip("ray")
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
-    from datakit.ray_local import init_local, shutdown_local
+    from datakit.convert.ray_local import init_local, shutdown_local
 
     if not ray.is_initialized():
         init_local(num_cpus=2)  # what `datakit convert` starts: loopback only, reaped with this process

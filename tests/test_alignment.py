@@ -1,4 +1,4 @@
-"""Tests for pointdit.alignment and pointdit.anchor_search: the weighted-median primitive, MoGe's 64 x 64 sample
+"""Tests for pointdit.evaluate.alignment and pointdit.evaluate.anchor_search: the weighted-median primitive, MoGe's 64 x 64 sample
 set, alignment recovering known transforms, and the fast anchor search returning exactly what the exhaustive search
 returns, on the CPU (numpy sorts) and on the accelerator code path (torch sorts, run here on CPU tensors).
 Brute-force references are independent numpy code."""
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from pointdit import alignment as A
-from pointdit import anchor_search as S
-from pointdit.metrics import evaluate_sample
+from pointdit.evaluate import alignment as A
+from pointdit.evaluate import anchor_search as S
+from pointdit.evaluate.metrics import evaluate_sample
 from tests.fixtures.wall_scene import wall_scene
 
 # ------------------------------------------------------------------------------------------ weighted median / L1

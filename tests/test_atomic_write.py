@@ -1,4 +1,4 @@
-"""The one atomic write (datakit.storage.atomic_write / atomic_dir): whole or not at all, one temporary-name
+"""The one atomic write (datakit.store.core.atomic_write / atomic_dir): whole or not at all, one temporary-name
 scheme (``.tmp-<pid>-<uuid>-<name>``) used by every writer, so every stale-temporary clean-up knows it."""
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from datakit import atomic_write, parse_temp_name, temp_path
+from datakit.format.shards import write_shard
 from datakit.schema import Sample
-from datakit.shards import write_shard
-from datakit.storage import LocalStore, atomic_dir
-from pointdit import checkpoint as ckpt
+from datakit.store.core import LocalStore, atomic_dir
+from pointdit.train import checkpoint as ckpt
 
 
 def test_whole_or_not_at_all(tmp_path: Path) -> None:

@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from datakit.augment import (
+from datakit.format.shards import MASK_SKY, MASK_VALID, encode_mask
+from datakit.load.augment import (
     PRESETS,
     AugmentConfig,
     Window,
@@ -25,7 +26,6 @@ from datakit.augment import (
     plan_window,
     sample_rng,
 )
-from datakit.shards import MASK_SKY, MASK_VALID, encode_mask
 from tests.fixtures.shards import coord_sample
 
 
@@ -277,6 +277,6 @@ def test_presets_are_named_once() -> None:
     assert PRESETS == ("stage1", "stage2", "none")
     for name in PRESETS:
         assert AugmentConfig.preset(name) == getattr(AugmentConfig, name)()
-    from pointdit.train_config import AUGMENT_PRESETS
+    from pointdit.train.config import AUGMENT_PRESETS
 
     assert AUGMENT_PRESETS is PRESETS  # the trainer's config validates against the same tuple

@@ -1,4 +1,4 @@
-"""pointdit.batch.to_device: the trainer's side of the loader contract (uint8 / float16 in, float32 on the device)."""
+"""pointdit.train.batch.to_device: the trainer's side of the loader contract (uint8 / float16 in, float32 on the device)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from pointdit.batch import image_to_float, to_device
+from pointdit.train.batch import image_to_float, to_device
 
 
 def _batch(points_dtype: torch.dtype = torch.float16) -> dict:

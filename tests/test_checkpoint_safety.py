@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from pointdit import checkpoint as ckpt
+from pointdit.train import checkpoint as ckpt
 from tests.fixtures.shards import procedural_dataset
 
 
@@ -216,7 +216,7 @@ def shards(tmp_path_factory) -> Path:
 
 
 def _cfg(shards: Path, out: Path, steps: int, *extra: str):
-    from pointdit.train_config import load_config
+    from pointdit.train.config import load_config
 
     overrides = [
         f"data.source={shards / 'manifest.parquet'}",
@@ -241,7 +241,7 @@ def _evil_file(path: Path, marker: Path) -> Path:
 
 
 def test_resume_and_init_from_refuse_a_malicious_checkpoint(shards: Path, tmp_path: Path) -> None:
-    from pointdit.train import train
+    from pointdit.train.trainer import train
 
     marker = tmp_path / "pwned"
     run = tmp_path / "run"
@@ -256,7 +256,7 @@ def test_resume_and_init_from_refuse_a_malicious_checkpoint(shards: Path, tmp_pa
 
 
 def test_trainer_start_up_removes_stale_checkpoint_temps(shards: Path, tmp_path: Path) -> None:
-    from pointdit.train import train
+    from pointdit.train.trainer import train
 
     run = tmp_path / "run"
     d = ckpt.checkpoint_dir(run)
@@ -277,7 +277,7 @@ def test_log_has_one_row_per_step_after_a_resume(shards: Path, tmp_path: Path, m
     with each step once, the resumed rows replacing the lost ones."""
     import json
 
-    from pointdit.train import train
+    from pointdit.train.trainer import train
 
     run = tmp_path / "run"
     train(_cfg(shards, run, 3))

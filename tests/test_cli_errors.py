@@ -28,7 +28,7 @@ def world(tmp_path_factory) -> dict[str, Path]:
     """A converted benchmark (2 samples), a good checkpoint, a malicious one and an image."""
     import cv2
 
-    from datakit.convert import ConvertConfig, convert
+    from datakit.convert.engine import ConvertConfig, convert
     from datakit.synth import SynthConfig, write_raw
 
     base = tmp_path_factory.mktemp("cli_errors")
@@ -99,7 +99,7 @@ def test_predict_bad_steps(world, tmp_path, capsys) -> None:
 
 
 def test_eval_refuses_an_empty_manifest(world, tmp_path, capsys) -> None:
-    from datakit.manifest import write_manifest
+    from datakit.format.manifest import write_manifest
 
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -180,7 +180,7 @@ def test_eval_parquet_that_is_no_manifest(world, tmp_path, capsys) -> None:
 
 @pytest.mark.parametrize("command", ["inspect", "verify", "preview"])
 def test_datakit_describes_a_non_parquet_manifest(world, tmp_path, capsys, command) -> None:
-    """The description lives in the one parquet reader (datakit.manifest), so every datakit command gets it."""
+    """The description lives in the one parquet reader (datakit.format.manifest), so every datakit command gets it."""
     from datakit.cli import main as datakit_main
 
     argv = [command, str(world["np"])] + (["--out", str(tmp_path / "p.png")] if command == "preview" else [])

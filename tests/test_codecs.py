@@ -1,4 +1,4 @@
-"""Tests for datakit.codecs: lossless round trips, byte/channel order against independently built bytes, and
+"""Tests for datakit.raw.codecs: lossless round trips, byte/channel order against independently built bytes, and
 CodecError (naming the file) for missing, truncated and garbage inputs.
 
 Byte-layout checks use a tiny pure-python PNG encoder/decoder below, so they do not trust OpenCV's channel
@@ -20,8 +20,8 @@ import OpenEXR
 import pytest
 import scipy.io
 
-from datakit import codecs as C
-from datakit.codecs import CodecError
+from datakit.raw import codecs as C
+from datakit.raw.codecs import CodecError
 from pipelines.real_data import missing_reason, real_data_path
 
 H, W = 6, 10
@@ -655,7 +655,7 @@ def test_require_file_names_the_real_cause(tmp_path: Path) -> None:
 
 
 def test_array_spec_dtype_rank_and_values(tmp_path: Path) -> None:
-    from datakit.arrayspec import ArraySpec
+    from datakit.raw.arrayspec import ArraySpec
 
     spec = ArraySpec(
         "depth",
@@ -696,7 +696,7 @@ def test_array_spec_dtype_rank_and_values(tmp_path: Path) -> None:
 
 def test_array_spec_catches_overwritten_bytes(tmp_path: Path) -> None:
     """32 overwritten data bytes in a float32 depth .npy keep its size and header: only the values can tell."""
-    from datakit.arrayspec import ArraySpec
+    from datakit.raw.arrayspec import ArraySpec
 
     spec = ArraySpec("depth", finite_range=(1e-3, 1e7), nan_ok=True, posinf_ok=True)
     d = RNG.uniform(0.5, 80.0, (24, 40)).astype(np.float32)

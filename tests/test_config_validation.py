@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from pointdit.train_config import TrainConfig, load_config
+from pointdit.train.config import TrainConfig, load_config
 
 TINY = Path(__file__).resolve().parent.parent / "configs" / "tiny.yaml"
 

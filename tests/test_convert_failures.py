@@ -17,13 +17,13 @@ from pathlib import Path
 
 import pytest
 
-from datakit import convert as conv
-from datakit import manifest as mf
 from datakit.cli import main as datakit_main
-from datakit.outlock import LOCK_NAME, OutputLocked, break_lock, store_lock, writer_lock
+from datakit.convert import engine as conv
+from datakit.format import manifest as mf
 from datakit.sources import available_sources
 from datakit.sources.base import POSITIVE, Check, validate_options
-from datakit.storage import LocalStore
+from datakit.store.core import LocalStore
+from datakit.store.lock import LOCK_NAME, OutputLocked, break_lock, store_lock, writer_lock
 from datakit.synth import SynthConfig, write_raw
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,7 +44,7 @@ def _cli(raw: Path, out: Path, *extra: str) -> list[str]:
 HOLD = """
 import os, sys, time
 from pathlib import Path
-import datakit.convert as c
+import datakit.convert.engine as c
 from datakit.cli import main
 go, started = Path(sys.argv[1]), Path(sys.argv[2])
 real = c.convert_shard
@@ -154,7 +154,7 @@ def test_lock_on_a_real_s3_server(s3_env) -> None:
     holder, deleted on release; `datakit unlock` removes one a dead run left behind."""
     import uuid
 
-    from datakit.storage import open_store
+    from datakit.store.core import open_store
 
     url = f"s3://{s3_env.bucket}/lock-{uuid.uuid4().hex[:8]}"
     with writer_lock(url):
@@ -216,7 +216,7 @@ def test_stale_temps_removed_only_under_own_output(tmp_path: Path) -> None:
     mine = [
         out / "shards" / ".tmp-shard_00002-1234abcd.zarr",  # earlier versions' names
         out / "parts" / ".tmp-99-shard_00002.json",
-        out / "shards" / ".tmp-99-0badc0de-shard_00003.zarr",  # datakit.storage's scheme
+        out / "shards" / ".tmp-99-0badc0de-shard_00003.zarr",  # datakit.store.core's scheme
         out / "parts" / ".tmp-99-0badc0de-shard_00003.json",
     ]
     keep = [

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import datakit
-from datakit import manifest as mf
 from datakit.cli import main as datakit_main
-from datakit.convert import ConvertConfig, convert
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format import manifest as mf
 from datakit.synth import SynthConfig, write_raw
 
 
@@ -54,7 +54,7 @@ def test_killed_driver_resumes_to_the_same_result(ray_session, raw_tree: Path, t
     out = tmp_path / "killed"
     script = (
         "import sys, os, signal\n"
-        "import datakit.convert as c\n"
+        "import datakit.convert.engine as c\n"
         "real = c.convert_shard\n"
         "count = {'n': 0}\n"
         "def once(*a, **k):\n"

@@ -15,11 +15,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from datakit import manifest as mf
 from datakit.cli import main as datakit_main
+from datakit.format import manifest as mf
 from datakit.inspect import preview_grid, summarize, verify
-from datakit.storage import open_store
-from datakit.stream import PointMapStream
+from datakit.load.stream import PointMapStream
+from datakit.store.core import open_store
 
 pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create:UserWarning")
 
@@ -128,7 +128,7 @@ def test_convert_to_s3_verify_inspect_mix_stream(raw: Path, s3_env, tmp_path: Pa
 
 def test_commit_objects_come_after_the_shard_and_manifest_last(raw: Path, s3_env, monkeypatch) -> None:
     """A reader never sees a half-written shard: every commit object names only uploaded objects."""
-    from datakit.s3store import S3Store
+    from datakit.store.s3 import S3Store
 
     url = _url(s3_env)
     order: list[str] = []

@@ -14,11 +14,11 @@ from pathlib import Path
 import pytest
 import torch
 
-import pointdit.evaluate as evaluate_mod
-import pointdit.train as train_mod
+import pointdit.evaluate.runner as evaluate_mod
+import pointdit.train.trainer as train_mod
 from pipelines.gpu_check import trainer_read_counter
-from pointdit.train import train
-from pointdit.train_config import load_config
+from pointdit.train.config import load_config
+from pointdit.train.trainer import train
 from tests.fixtures.shards import procedural_dataset
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -144,7 +144,7 @@ def test_bf16_eval_metrics_close_to_fp32(data, runs, monkeypatch) -> None:
     differ by bf16 rounding (0.2 % relative per value); Rel, a mean over ~1000 pixels, moves by ~1e-4
     (allowed 2e-3); delta1 and BF1 count thresholded pixels, each flip 1/1024 of a 32x32 map: allowed 0.01
     (10 pixels; measured: at most 1)."""
-    from pointdit.evaluate import Benchmark, EvalConfig, evaluate_benchmark
+    from pointdit.evaluate.runner import Benchmark, EvalConfig, evaluate_benchmark
     from pointdit.loading import load_model_from_checkpoint
 
     ckpt = runs["fp32"]["result"].run_dir / "checkpoints" / "last.pt"
@@ -213,10 +213,10 @@ def test_no_host_reads_in_the_training_step_except_at_log_steps(data) -> None:
 def test_compiled_model_matches_eager() -> None:
     """torch.compile of the training forward (FlowLoss, as run.compile=true does) on the CPU: loss and gradients
     agree with eager to float32 round-off (inductor reorders reductions and fuses elementwise ops)."""
-    from pointdit.configs import get_config
-    from pointdit.flow import FlowConfig
-    from pointdit.model import build_model
-    from pointdit.train import FlowLoss, draw_time_and_noise
+    from pointdit.model.configs import get_config
+    from pointdit.model.flow import FlowConfig
+    from pointdit.model.network import build_model
+    from pointdit.train.trainer import FlowLoss, draw_time_and_noise
 
     torch.manual_seed(0)
     model = build_model(get_config("tiny", resolution=32))

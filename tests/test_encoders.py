@@ -1,4 +1,4 @@
-"""pointdit.encoders: a tiny DINOv3 written with save_pretrained, loaded back, and checked layer by layer
+"""pointdit.model.encoders: a tiny DINOv3 written with save_pretrained, loaded back, and checked layer by layer
 against transformers' own DINOv3ViTBackbone; the linear patch embedding."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import torch
 import torch.nn.functional as F
 from transformers import DINOv3ViTBackbone, DINOv3ViTConfig, DINOv3ViTModel
 
-from pointdit.configs import get_config
-from pointdit.encoders import DINOv3Encoder, LinearEncoder, build_encoder, load_dinov3, uniform_layers
-from pointdit.model import build_model, patchify
+from pointdit.model.configs import get_config
+from pointdit.model.encoders import DINOv3Encoder, LinearEncoder, build_encoder, load_dinov3, uniform_layers
+from pointdit.model.network import build_model, patchify
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)

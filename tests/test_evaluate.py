@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from pointdit import evaluate as ev
-from pointdit.evaluate import EvalConfig, EvalReport, Setting, run_evaluation
+from pointdit.evaluate import runner as ev
+from pointdit.evaluate.runner import EvalConfig, EvalReport, Setting, run_evaluation
 
 RES = 16
 # sizes differ so that a sample-weighted mean differs from a plain mean over benchmarks
@@ -37,9 +37,9 @@ def make_checkpoint(
     run_dir: Path, resolution: int = RES, seed: int = 0, flow=None
 ) -> tuple[Path, torch.nn.Module]:
     """A tiny model with perturbed weights saved as a training checkpoint; returns (path, model with EMA-1)."""
-    from pointdit.checkpoint import save_checkpoint
-    from pointdit.configs import get_config
-    from pointdit.model import build_model
+    from pointdit.model.configs import get_config
+    from pointdit.model.network import build_model
+    from pointdit.train.checkpoint import save_checkpoint
 
     torch.manual_seed(seed)
     m = build_model(get_config("tiny", resolution=resolution))
@@ -66,7 +66,7 @@ def make_checkpoint(
 
 
 def convert_tree(raw: Path, out: Path, limit: int | None = None) -> Path:
-    from datakit.convert import ConvertConfig, convert
+    from datakit.convert.engine import ConvertConfig, convert
 
     convert(ConvertConfig("procedural", raw, out, use_ray=False, progress=False, limit=limit))
     return out
@@ -97,7 +97,7 @@ def flag_as_benchmark(out: Path, name: str) -> Path:
 def eval_inputs(s, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Reference pixels of one Sample (read back by ``datakit.iter_samples``): the evaluation transform applied
     by ``augment_sample`` (shorter side to S, centre crop, nearest for points and masks), independently of the
-    loader's batch code that ``pointdit.evaluate`` reads through."""
+    loader's batch code that ``pointdit.evaluate.runner`` reads through."""
     import datakit
 
     mask = datakit.encode_mask(s.valid, s.sky)
@@ -179,8 +179,8 @@ def test_every_benchmark_evaluates_end_to_end(full_run):
 def test_scores_match_metrics_on_the_eval_transform(full_run, world):
     """A per-sample score is evaluate_sample of the model's 1-step zeros prediction on the centre crop."""
     import datakit
-    from pointdit.flow import sample
-    from pointdit.metrics import evaluate_sample
+    from pointdit.evaluate.metrics import evaluate_sample
+    from pointdit.model.flow import sample
 
     cfg, report = full_run
     res = next(r for r in report.results if r["benchmark"] == "hammer")
@@ -307,9 +307,9 @@ def test_markdown_has_the_paper_layout(full_run):
 
 def _plane_dataset(out: Path, depth: float = 2.5, h: int = 36, w: int = 44) -> Path:
     """One converted dataset whose scenes are single fronto-parallel planes (with a few invalid pixels)."""
-    from datakit.manifest import manifest_row, write_manifest
+    from datakit.format.manifest import manifest_row, write_manifest
+    from datakit.format.shards import write_shard
     from datakit.schema import Sample
-    from datakit.shards import write_shard
 
     rng = np.random.default_rng(3)
     samples = []
@@ -425,7 +425,7 @@ def test_missing_benchmarks_are_named_together(world, tmp_path):
 
 
 def test_a_mixture_parquet_is_split_into_its_benchmarks(world, tmp_path):
-    from datakit.mixture import build_mixture
+    from datakit.load.mixture import build_mixture
 
     spec = write_spec(tmp_path / "s.yaml", ["hammer", "kitti"])
     mix = build_mixture(spec, world["root"], tmp_path / "mix.parquet")
@@ -449,7 +449,7 @@ def test_a_mixture_parquet_is_split_into_its_benchmarks(world, tmp_path):
 
 
 def test_sample_from_is_flow_sample(world):
-    from pointdit.flow import FlowConfig, sample
+    from pointdit.model.flow import FlowConfig, sample
 
     model = world["model"]
     x = torch.rand(2, 3, RES, RES, generator=torch.Generator().manual_seed(0))
@@ -513,8 +513,8 @@ def test_settings_and_config_validation():
 
 
 def test_loading_uses_ema_weights_resolution_and_flow_config(tmp_path):
-    from pointdit.flow import FlowConfig
     from pointdit.loading import flow_config_from_state, load_model_from_checkpoint
+    from pointdit.model.flow import FlowConfig
 
     path, model = make_checkpoint(tmp_path / "run", flow=FlowConfig(prediction="v", t_eps=0.1))
     loaded, state = load_model_from_checkpoint(path, device="cpu")
@@ -614,7 +614,7 @@ def test_bf1_comes_from_the_data_not_the_name(world, tmp_path):
     assert [(b.name, b.bf1) for b in ev.resolve_benchmarks(str(hammer), None)] == [("hammer", False)]
     spec = write_spec(tmp_path / "s.yaml", ["kitti", "hammer"])
     assert [b.bf1 for b in ev.resolve_benchmarks(str(spec), str(tmp_path))] == [True, False]
-    from datakit.mixture import build_mixture
+    from datakit.load.mixture import build_mixture
 
     mix = build_mixture(spec, tmp_path, tmp_path / "mix.parquet")
     assert [(b.component, b.bf1) for b in ev.resolve_benchmarks(str(mix), None)] == [
@@ -670,7 +670,7 @@ def test_unreadable_samples_are_counted_and_named_not_scored(world, tmp_path):
 
 
 def test_best_and_worst_are_chosen_by_rel_p_without_repeats():
-    from pointdit.eval_pictures import choose_best_worst
+    from pointdit.evaluate.pictures import choose_best_worst
 
     recs = [{"row": i, "id": f"s{i}", "a": {"rel_p": rel}} for i, rel in enumerate([0.5, 0.1, 0.9, 0.3, 0.7])]
     recs.append({"row": 5, "id": "s5", "a": None})  # not scored: never chosen

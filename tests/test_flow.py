@@ -1,4 +1,4 @@
-"""pointdit.flow: time sampling, the loss against hand-computed values, the Euler sampler against an oracle
+"""pointdit.model.flow: time sampling, the loss against hand-computed values, the Euler sampler against an oracle
 denoiser (straight-line transport), and a tiny PointDiT overfitting one batch."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import pytest
 import torch
 from torch import nn
 
-from pointdit.configs import get_config
-from pointdit.flow import FlowConfig, sample, sample_t, training_loss
-from pointdit.model import build_model
+from pointdit.model.configs import get_config
+from pointdit.model.flow import FlowConfig, sample, sample_t, training_loss
+from pointdit.model.network import build_model
 
 
 class Oracle(nn.Module):

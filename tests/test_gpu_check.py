@@ -20,8 +20,8 @@ from pipelines.gpu_check import (
     oom_guard,
     peak_tflops,
 )
-from pointdit.configs import get_config
-from pointdit.model import flops_breakdown
+from pointdit.model.configs import get_config
+from pointdit.model.network import flops_breakdown
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,4 +1,4 @@
-"""Tests for pointdit.metrics: metrics match hand-computed values, BF1 follows Depth Pro's conventions, the entry
+"""Tests for pointdit.evaluate.metrics: metrics match hand-computed values, BF1 follows Depth Pro's conventions, the entry
 points check their inputs, and evaluate_sample composes alignment and formulas as MoGe does. Brute-force references
 are independent numpy code."""
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from pointdit import metrics as M
+from pointdit.evaluate import metrics as M
 from tests.fixtures.wall_scene import wall_scene
 
 
@@ -106,7 +106,7 @@ def test_bad_inputs_raise_errors_naming_the_sample():
 def test_inputs_are_checked_once_and_exactly():
     """The finiteness check sums first (cheap) but never lets a non-finite value through, nor rejects finite values
     whose sum overflows; valid_values is x[mask]."""
-    from pointdit.metric_inputs import check_finite, valid_values
+    from pointdit.evaluate.metric_inputs import check_finite, valid_values
 
     huge = torch.full((4, 3), 1e308, dtype=torch.float64)  # finite, but the sum overflows to inf
     check_finite(huge, "pred points", "s")

@@ -10,7 +10,7 @@ import pytest
 
 import datakit
 from datakit.cli import main as cli_main
-from datakit.mixture import (
+from datakit.load.mixture import (
     SpecError,
     build_mixture,
     epoch_size_of,

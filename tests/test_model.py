@@ -1,4 +1,4 @@
-"""pointdit.model and pointdit.configs: init, shapes, positions, checkpoints, parameter counts, FLOPs."""
+"""pointdit.model.network and pointdit.model.configs: init, shapes, positions, checkpoints, parameter counts, FLOPs."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pointdit.configs import ModelConfig, get_config
-from pointdit.model import (
+from pointdit.model.configs import ModelConfig, get_config
+from pointdit.model.network import (
     RoPE2D,
     build_model,
     flops_breakdown,

@@ -1,4 +1,4 @@
-"""pointdit.normalize against an analytic pinhole scene: statistics, invariances, the sky sphere, weights."""
+"""pointdit.model.normalize against an analytic pinhole scene: statistics, invariances, the sky sphere, weights."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from pointdit.normalize import denormalize, filter_prediction, normalize_points, sky_directions
+from pointdit.model.normalize import denormalize, filter_prediction, normalize_points, sky_directions
 
 H, W = 24, 40
 FX, FY, CX, CY = 30.0, 28.0, 19.3, 11.7  # pixel-centre convention: u = column + 0.5

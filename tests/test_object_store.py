@@ -8,8 +8,8 @@ import uuid
 
 import pytest
 
-from datakit.s3store import AccessDeniedError, BucketNotFoundError, ObjectNotFoundError, S3Store
-from datakit.storage import LocalStore, open_store, publish_shard, split_location
+from datakit.store.core import LocalStore, open_store, publish_shard, split_location
+from datakit.store.s3 import AccessDeniedError, BucketNotFoundError, ObjectNotFoundError, S3Store
 
 
 @pytest.fixture

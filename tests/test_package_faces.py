@@ -92,7 +92,9 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_no_import_cycle_in_datakit_or_pointdit() -> None:
     graph, missing = import_graph()
-    assert {"datakit", "datakit.shards", "pointdit.model", "pointdit.configs"} <= set(graph)
+    assert {"datakit", "datakit.format.shards", "pointdit.model.network", "pointdit.model.configs"} <= set(
+        graph
+    )
     assert not missing, "imports of modules that do not exist:\n" + "\n".join(missing)
     cycle = find_cycle(graph)
     assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
@@ -157,9 +159,9 @@ def test_datakit_exports_resolve_to_the_objects_their_modules_define() -> None:
     assert set(dir(datakit)) >= set(datakit.__all__)
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         datakit.nope  # noqa: B018
-    from datakit import manifest  # a submodule still imports as one
+    from datakit.format import manifest  # a submodule still imports as one
 
-    assert manifest.__name__ == "datakit.manifest"
+    assert manifest.__name__ == "datakit.format.manifest"
 
 
 def test_import_datakit_stays_light() -> None:

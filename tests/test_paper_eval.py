@@ -8,10 +8,10 @@ from dataclasses import replace
 import pytest
 import torch
 
-from pointdit import evaluate as ev
-from pointdit.evaluate import EvalConfig
-from pointdit.flow import sample
-from pointdit.metrics import evaluate_sample
+from pointdit.evaluate import runner as ev
+from pointdit.evaluate.metrics import evaluate_sample
+from pointdit.evaluate.runner import EvalConfig
+from pointdit.model.flow import sample
 from tests.test_evaluate import eval_inputs
 
 RES = 16
@@ -19,10 +19,10 @@ RES = 16
 
 @pytest.fixture(scope="module")
 def bench_and_model(tmp_path_factory):
-    from datakit.convert import ConvertConfig, convert
+    from datakit.convert.engine import ConvertConfig, convert
     from datakit.synth import SynthConfig, write_raw
-    from pointdit.configs import get_config
-    from pointdit.model import build_model
+    from pointdit.model.configs import get_config
+    from pointdit.model.network import build_model
 
     base = tmp_path_factory.mktemp("paper_eval")
     write_raw(base / "raw", SynthConfig(n=2, size=40, seed=3), progress=False)

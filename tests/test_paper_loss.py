@@ -13,8 +13,8 @@ import pytest
 import torch
 from torch import nn
 
-from pointdit.flow import FlowConfig, camera_in_normalized_frame, predict, training_loss
-from pointdit.normalize import normalize_points
+from pointdit.model.flow import FlowConfig, camera_in_normalized_frame, predict, training_loss
+from pointdit.model.normalize import normalize_points
 
 # The paper's numbers (Sec. 3.1 and 3.3), written once.
 PAPER_FLOW = dict(

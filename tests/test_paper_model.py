@@ -12,9 +12,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pointdit.configs import get_config
-from pointdit.encoders import DINOV3_PRESETS
-from pointdit.model import PointDiT, build_model
+from pointdit.model.configs import get_config
+from pointdit.model.encoders import DINOV3_PRESETS
+from pointdit.model.network import PointDiT, build_model
 
 RES = 32  # tiny: patch 8, a 4 x 4 token grid
 

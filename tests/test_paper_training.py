@@ -15,11 +15,11 @@ import cv2
 import numpy as np
 import pytest
 
-from datakit.augment import AugmentConfig, augment, sample_rng
-from pointdit.configs import get_config
-from pointdit.flow import FlowConfig
-from pointdit.train import learning_rate
-from pointdit.train_config import load_config
+from datakit.load.augment import AugmentConfig, augment, sample_rng
+from pointdit.model.configs import get_config
+from pointdit.model.flow import FlowConfig
+from pointdit.train.config import load_config
+from pointdit.train.trainer import learning_rate
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

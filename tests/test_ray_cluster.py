@@ -20,9 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from datakit import manifest as mf
-from datakit.convert import ConvertConfig, convert
-from datakit.ray_local import _descendants, _is_ray, _reap, _start_time
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.convert.ray_local import _descendants, _is_ray, _reap, _start_time
+from datakit.format import manifest as mf
 from datakit.synth import SynthConfig, write_raw
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -93,7 +93,7 @@ def test_local_session_listens_on_loopback_only(ray_session) -> None:
 DRIVER = """
 import json, os, sys, time
 import ray
-from datakit.ray_local import init_local, _descendants, _is_ray
+from datakit.convert.ray_local import init_local, _descendants, _is_ray
 init_local(num_cpus=1, _temp_dir=sys.argv[1])
 ray.get(ray.remote(lambda: 0).remote())
 print(json.dumps([p for p in _descendants(os.getpid()) if _is_ray(p[0])]), flush=True)
@@ -153,7 +153,7 @@ def _port_open(port: int) -> bool:
 def _wait_nodes(address: str, n: int, env: dict, timeout: float = 90) -> list[str]:
     probe = (
         "import json, ray\n"
-        "from datakit.ray_local import init_cluster\n"
+        "from datakit.convert.ray_local import init_cluster\n"
         f"init_cluster({address!r})\n"
         "print(json.dumps([x['NodeID'] for x in ray.nodes() if x['Alive']]))\n"
     )

@@ -30,8 +30,8 @@ def test_readme_duckdb_manifest_query_runs(tmp_path: Path, monkeypatch) -> None:
     import duckdb  # the dev extra: a missing reader is a failure, not a skip
     import numpy as np
 
-    from datakit.convert import ConvertConfig, convert
-    from datakit.manifest import read_manifest
+    from datakit.convert.engine import ConvertConfig, convert
+    from datakit.format.manifest import read_manifest
     from datakit.synth import SynthConfig, write_raw
     from tests.fixtures.mvs_synth import write_mvs_synth
 

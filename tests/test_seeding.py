@@ -83,7 +83,7 @@ class _Rows:
 def test_stream_sequence_is_still_version_1() -> None:
     """The stream's position -> row function is the one SEQUENCE_VERSION 1 names (checkpoints written before
     the seeding helper resume exactly); changing it requires a new version."""
-    from datakit.stream import DRAW_BLOCK, SEQUENCE_VERSION, Sequence
+    from datakit.load.stream import DRAW_BLOCK, SEQUENCE_VERSION, Sequence
 
     comp_code = np.array([0, 1, 0, 0, 1, 0, 1, 0])
     order = np.argsort(comp_code, kind="stable")
@@ -107,9 +107,9 @@ def test_stream_sequence_is_still_version_1() -> None:
 
 
 def test_augmentation_noise_and_scenes_are_derived_by_the_helper() -> None:
-    from datakit.augment import sample_rng
+    from datakit.load.augment import sample_rng
     from datakit.synth import sample_seed
-    from pointdit.evaluate import sample_noise_for
+    from pointdit.evaluate.runner import sample_noise_for
 
     assert _draws(sample_rng(4, 9, "ds/x/0")) == _draws(seeded_rng(4, "augment", 9, "ds/x/0"))
     gen = torch.Generator().manual_seed(torch_seed(4, "eval-noise", "ds/x/0"))
@@ -120,8 +120,8 @@ def test_augmentation_noise_and_scenes_are_derived_by_the_helper() -> None:
 
 
 def test_flow_time_and_noise_per_sample_whatever_the_batch() -> None:
-    from pointdit.flow import FlowConfig
-    from pointdit.train import draw_time_and_noise
+    from pointdit.model.flow import FlowConfig
+    from pointdit.train.trainer import draw_time_and_noise
 
     flow, cpu = FlowConfig(), torch.device("cpu")
     t, eps = draw_time_and_noise(["a", "b", "c"], (3, 4, 4), 0, 5, flow, cpu)

@@ -1,4 +1,4 @@
-"""The fast format-2 decoders (datakit.shard_codecs) equal straightforward references bit for bit: the point
+"""The fast format-2 decoders (datakit.format.shard_codecs) equal straightforward references bit for bit: the point
 decoder against ``decode_points_reference`` and the encoder's input (random and pinhole point maps, float16 and
 float32, with zero fill pixels), each pass it replaces (blocked running sums, cv2's float casts, cv2.merge)
 against numpy, the image decoder against a plain cumsum, and the reader's finite check against np.isfinite."""
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from numcodecs import Zstd
 
-from datakit import array_passes
-from datakit.array_passes import (
+from datakit.format import array_passes
+from datakit.format.array_passes import (
     ChunkDecodeError,
     _cv2_float16,
     all_finite,
@@ -19,14 +19,14 @@ from datakit.array_passes import (
     row_cumsum,
     zstd_decode_into,
 )
-from datakit.geometry import backproject, intrinsics_from_fov
-from datakit.shard_codecs import (
+from datakit.format.shard_codecs import (
     decode_image,
     decode_points,
     decode_points_reference,
     encode_image,
     encode_points,
 )
+from datakit.geometry import backproject, intrinsics_from_fov
 from tests.analytic_scene import checker_image, render
 
 F16_BITS = np.arange(2**16, dtype=np.uint32).astype(np.uint16)

@@ -1,4 +1,4 @@
-"""Shard format 2's chunk codecs (datakit.shard_codecs): bit-exact on every input, small on point maps, and
+"""Shard format 2's chunk codecs (datakit.format.shard_codecs): bit-exact on every input, small on point maps, and
 the conversion options that choose them (point dtype, image codec) recorded in the manifest."""
 
 from __future__ import annotations
@@ -8,10 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datakit import convert as conv
-from datakit import manifest as mf
-from datakit.geometry import backproject, intrinsics_from_fov
-from datakit.shard_codecs import (
+from datakit.convert import engine as conv
+from datakit.format import manifest as mf
+from datakit.format.shard_codecs import (
     ChunkDecodeError,
     ImageCodecSpec,
     decode_image,
@@ -19,7 +18,8 @@ from datakit.shard_codecs import (
     encode_image,
     encode_points,
 )
-from datakit.shards import ShardReader
+from datakit.format.shards import ShardReader
+from datakit.geometry import backproject, intrinsics_from_fov
 from datakit.sources import get_source
 from tests.analytic_scene import checker_image, render
 

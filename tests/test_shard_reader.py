@@ -1,4 +1,4 @@
-"""The one shard reader (datakit.shards.ShardReader): equal to zarr's own API on the same stores (every point
+"""The one shard reader (datakit.format.shards.ShardReader): equal to zarr's own API on the same stores (every point
 dtype, image codec, both formats, fill-value chunks), through the Store interface with one ranged read per
 array and sample, loud on damage (120 real byte flips), refusing shard paths outside the dataset root."""
 
@@ -14,13 +14,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from datakit import shards as sh
+from datakit.format import shards as sh
+from datakit.format.manifest import manifest_row, write_manifest
+from datakit.format.shards import DirectArray, ShardCorruptError, ShardFormatError, ShardReader, write_shard
 from datakit.inspect import verify
-from datakit.manifest import manifest_row, write_manifest
+from datakit.load.stream import PointMapStream
 from datakit.schema import Sample
-from datakit.shards import DirectArray, ShardCorruptError, ShardFormatError, ShardReader, write_shard
-from datakit.storage import LocalStore
-from datakit.stream import PointMapStream
+from datakit.store.core import LocalStore
 from tests.fixtures.shards import coord_sample, write_dataset, write_v1_shard
 
 SHARD = "shards/shard_00000.zarr"
@@ -68,7 +68,7 @@ def _dataset(tmp_path: Path) -> tuple[Path, list[tuple[str, str, int]]]:
 def test_direct_reader_equals_zarr_on_every_layout(tmp_path: Path) -> None:
     import zarr
 
-    from datakit.shard_codecs import register_zarr_codecs
+    from datakit.format.shard_codecs import register_zarr_codecs
 
     register_zarr_codecs()  # all plain zarr needs to read format 2
 
@@ -287,7 +287,7 @@ def test_reader_on_an_object_store_is_direct_and_batched(s3_env, tmp_path: Path,
     """On S3 (moto's server on 127.0.0.1) the same bytes, the direct path, all chunks of a batch in one call."""
     import uuid
 
-    from datakit.storage import open_store, publish_shard
+    from datakit.store.core import open_store, publish_shard
 
     out, where = _dataset(tmp_path)
     url = f"s3://{s3_env.bucket}/reader-{uuid.uuid4().hex[:8]}"

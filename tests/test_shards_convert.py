@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 import datakit
-from datakit import convert as conv
-from datakit import manifest as mf
+from datakit.convert import engine as conv
+from datakit.format import manifest as mf
+from datakit.format.shards import POINTS_RELATIVE_ERROR, write_shard
 from datakit.geometry import backproject, intrinsics_from_fov
 from datakit.inspect import preview_grid, summarize, verify
 from datakit.schema import Sample, SampleError
-from datakit.shards import POINTS_RELATIVE_ERROR, write_shard
 from datakit.sources import Discovery, SampleRef, Source, register
 from tests.analytic_scene import checker_image, render
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.sources import get_source
 from tests.fixtures.diode import GLASS, K_CORNER, MISSING, UNLISTED, options, write_diode
 
@@ -91,8 +91,8 @@ def test_failures_land_in_failures_parquet(tmp_path):
 
 
 def test_depth_npy_contract(tmp_path):
-    """A uint16 .npy or one with overwritten data bytes fails naming the file (datakit.arrayspec)."""
-    from datakit.codecs import CodecError
+    """A uint16 .npy or one with overwritten data bytes fails naming the file (datakit.raw.arrayspec)."""
+    from datakit.raw.codecs import CodecError
 
     info = write_diode(tmp_path)
     src = _src(tmp_path, info["split"])

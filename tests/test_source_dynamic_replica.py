@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.codecs import read_png_u16, write_json_gz
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
+from datakit.raw.codecs import read_png_u16, write_json_gz
 from datakit.sources import get_source
 from datakit.sources.dynamic_replica import DynamicReplicaSource, ndc_to_pixels
 from tests.fixtures.dynamic_replica import K_PIX, SEQ, H, W, write_dynamic_replica
@@ -165,7 +165,7 @@ def test_bad_annotations_raise_clearly(tmp_path):
 
 def test_depth_contract_refuses_a_plain_uint16_depth(tmp_path):
     """A millimetre uint16 PNG in the depths folder: its values read as float16 bits include negative depths."""
-    from datakit.codecs import CodecError, write_png_u16
+    from datakit.raw.codecs import CodecError, write_png_u16
 
     write_dynamic_replica(tmp_path)
     src = DynamicReplicaSource(tmp_path)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.codecs import CodecError, write_mat_v5
-from datakit.convert import ConvertConfig, convert
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.geometry import corner_k
-from datakit.manifest import read_failures
+from datakit.raw.codecs import CodecError, write_mat_v5
 from datakit.sources import get_source
 from datakit.sources.eden import EdenSource, standard_k
 from tests.fixtures.eden import K_LEFT, K_RIGHT, H, W, write_eden

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.geometry import backproject, intrinsics_matrix
-from datakit.manifest import read_failures
 from datakit.sources import get_source
 from datakit.sources.eth3d import Eth3dOptions, thin_prism_fisheye_rays
 from tests.fixtures.eth3d import FISHEYE, OCCLUDED, fisheye_rays_reference, write_eth3d

@@ -9,10 +9,10 @@ import shutil
 import numpy as np
 import pytest
 
-from datakit.codecs import read_hdf5, write_hdf5
-from datakit.convert import ConvertConfig, convert
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.geometry import camera_rays, intrinsics_matrix, points_from_rays, rays_from_matrix
-from datakit.manifest import read_failures
+from datakit.raw.codecs import read_hdf5, write_hdf5
 from datakit.sources import get_source
 from datakit.sources.hypersim import HypersimOptions, read_camera_table
 from pipelines.real_data import missing_reason, real_data_path
@@ -444,8 +444,8 @@ def test_missing_camera_table_is_a_clear_error(tmp_path):
 
 def test_depth_contract_catches_bytes_hdf5_cannot(tree):
     """Uncompressed HDF5 data has no checksum: overwritten depth bytes read back fine, and the depth contract
-    (datakit.arrayspec) refuses the implausible values naming the file."""
-    from datakit.codecs import CodecError
+    (datakit.raw.arrayspec) refuses the implausible values naming the file."""
+    from datakit.raw.codecs import CodecError
 
     root, _ = tree
     src = _source(root)

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.sources import get_source
 from datakit.sources.irs import IRSOptions, IRSSource, disparity_ratio, parse_baselines
 from tests.fixtures.irs import BASELINE_BL2, H, W, centred_k, write_frame, write_irs
@@ -139,7 +139,7 @@ def test_missing_rgb_and_size_mismatch_raise(tmp_path):
     with pytest.raises(Exception, match="l_00001.png"):
         src.load(ref)
     write_frame(tmp_path / "Home" / "S", "00001")
-    from datakit.codecs import write_png_rgb
+    from datakit.raw.codecs import write_png_rgb
 
     write_png_rgb(tmp_path / "Home" / "S" / "l_00001.png", np.zeros((H, W + 2, 3), np.uint8))
     ref = next(r for r in IRSSource(tmp_path).discover().refs if r.scene == "Home/S")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_excluded, read_failures
 from datakit.geometry import crop_intrinsics
-from datakit.manifest import read_excluded, read_failures
 from datakit.sources import get_source
 from datakit.sources.kitti import EVAL_CROPS
 from tests.fixtures.kitti import KB_HW, options, write_kitti

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.sources import get_source
 from datakit.sources.mvs_synth import MVSSynthSource
 from tests.fixtures.mvs_synth import INTRINSICS, H, W, write_broken_gtav540, write_mvs_synth
@@ -93,7 +93,7 @@ def test_channel_fallback_and_missing_channel(tmp_path):
     expected = write_mvs_synth(tmp_path / "a", channel="Z")  # a lone channel of another name is accepted
     ref = MVSSynthSource(tmp_path / "a").discover().refs[0]
     assert rel_err(MVSSynthSource(tmp_path / "a").load(ref), expected[ref.id]) < REL_TOL
-    from datakit.codecs import write_exr
+    from datakit.raw.codecs import write_exr
 
     depth = tmp_path / "a" / ref.file("depth")
     write_exr(depth, {"A": np.ones((H, W), np.float32), "B": np.ones((H, W), np.float32)})
@@ -164,7 +164,7 @@ def test_intrinsics_check_tolerance_and_refused_correction(tmp_path):
     raw = tmp_path / "b"
     write_broken_gtav540(raw, 960)
     pose = raw / "GTAV_540/0000/poses/0000.json"
-    from datakit.codecs import read_json, write_json
+    from datakit.raw.codecs import read_json, write_json
 
     numbers = read_json(pose)
     numbers["c_y"] = 200.0
@@ -175,7 +175,7 @@ def test_intrinsics_check_tolerance_and_refused_correction(tmp_path):
 
 
 def test_depth_contract(tmp_path):
-    from datakit.codecs import CodecError, write_exr
+    from datakit.raw.codecs import CodecError, write_exr
 
     write_mvs_synth(tmp_path)
     ref = MVSSynthSource(tmp_path).discover().refs[0]

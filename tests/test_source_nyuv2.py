@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.sources import get_source
 from tests.fixtures.nyuv2 import (
     EIGEN_BOX,
@@ -196,7 +196,7 @@ def test_accepted_layouts_are_listed():
 
 
 def test_depth_contract_refuses_implausible_depth(tmp_path):
-    from datakit.codecs import CodecError, write_png_u16
+    from datakit.raw.codecs import CodecError, write_png_u16
 
     info = write_nyuv2_png(tmp_path, listed=(1,), missing=())
     ref = _src(tmp_path, info["split"]).discover().refs[0]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.sources.omniworld_game import OmniWorldGameOptions, OmniWorldGameSource, decode_depth
 from tests.fixtures.omniworld_game import NEAR_PIXEL, SCENE_A, SCENE_B, write_omniworld_game
 

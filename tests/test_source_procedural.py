@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datakit.codecs import write_png_u16
-from datakit.convert import ConvertConfig, convert
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.geometry import camera_rays, intrinsics_matrix
-from datakit.manifest import read_failures
+from datakit.raw.codecs import write_png_u16
 from datakit.sources import get_source
 from datakit.sources.procedural import ProceduralSource
 from datakit.synth import RenderedScene, SynthConfig, render_sample, write_raw, write_scene
@@ -134,7 +134,7 @@ def test_sky_mask_wins_over_the_sentinel_and_counts_disagreement(tree):
     ref = ProceduralSource(root).discover().refs[1]  # outdoor
     exp = expected[ref.id]
     depth_path = root / ref.file("depth")
-    from datakit.codecs import read_png_u16
+    from datakit.raw.codecs import read_png_u16
 
     depth = read_png_u16(depth_path)
     r, c = np.argwhere(exp.sky)[0]

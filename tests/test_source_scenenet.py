@@ -7,8 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.sources import get_source
 from datakit.sources.scenenet import SceneNetOptions, read_background_ids
 from tests.fixtures.scenenet import (

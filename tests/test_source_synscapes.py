@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.sources.synscapes import SynscapesOptions, SynscapesSource
 from tests.fixtures.synscapes import CLASS_SKY_PIXEL, FAR_PIXEL, NAN_PIXEL, write_synscapes
 
@@ -89,7 +89,7 @@ def test_sky_from_far_depth_alone_without_class_maps(tmp_path):
 
 
 def test_depth_contract(tmp_path):
-    from datakit.codecs import CodecError, write_exr
+    from datakit.raw.codecs import CodecError, write_exr
 
     write_synscapes(tmp_path, frames=(1,))
     ref = SynscapesSource(tmp_path).discover().refs[0]

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.codecs import CodecError
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
+from datakit.raw.codecs import CodecError
 from datakit.sources.tartanair import TartanAirOptions, TartanAirSource
 from tests.fixtures.tartanair import INF_PIXEL, NAN_PIXEL, options_kwargs, write_tartanair
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.codecs import CodecError, read_png_float32_rgba, read_png_u8
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
+from datakit.raw.codecs import CodecError, read_png_float32_rgba, read_png_u8
 from datakit.sources.tartanground import TartanGroundOptions, TartanGroundSource
 from tests.fixtures.tartanground import OTHER_ENV_SKY_PIXEL, options_kwargs, write_tartanground
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
 from datakit.sources.urbansyn import UrbanSynOptions, UrbanSynSource
 from tests.fixtures.urbansyn import FOCAL_MM, SENSOR_H_MM, SENSOR_W_MM, write_urbansyn
 

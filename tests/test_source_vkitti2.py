@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datakit.codecs import write_png_rgb, write_png_u8, write_png_u16
-from datakit.convert import ConvertConfig, convert
-from datakit.manifest import read_failures
+from datakit.convert.engine import ConvertConfig, convert
+from datakit.format.manifest import read_failures
+from datakit.raw.codecs import write_png_rgb, write_png_u8, write_png_u16
 from datakit.sources import get_source
 from datakit.sources.vkitti2 import VKitti2Options
 from tests.fixtures.vkitti2 import CLASS_SKY_PIXEL, FAR_PIXEL, write_vkitti2

@@ -11,8 +11,8 @@ import torch
 from scipy.stats import chisquare
 from torch.utils.data import DataLoader
 
-from datakit.mixture import build_mixture, parse_spec
-from datakit.stream import DRAW_BLOCK, PointMapStream, Sequence, load_rows
+from datakit.load.mixture import build_mixture, parse_spec
+from datakit.load.stream import DRAW_BLOCK, PointMapStream, Sequence, load_rows
 from tests.fixtures.shards import corrupt_shard, write_dataset
 
 pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create:UserWarning")
@@ -179,10 +179,10 @@ def test_corrupt_shard_is_skipped_counted_and_logged(tmp_path: Path, caplog) -> 
     assert n_bad > 0 and stream.skipped >= n_bad
     assert sum(max(b["skipped"] for b in batches if b["worker"] == w) for w in (0, 1)) == stream.skipped
     # the substitutes are deterministic: a second run (in this process, so its log is captured) is the same
-    with caplog.at_level(logging.WARNING, logger="datakit.stream"):
+    with caplog.at_level(logging.WARNING, logger="datakit.load.stream"):
         again = list(PointMapStream(ds, 16, batch_size=4, seed=1, steps=6))
     _assert_same(batches, again)
-    logged = [r.getMessage() for r in caplog.records if r.name == "datakit.stream"]
+    logged = [r.getMessage() for r in caplog.records if r.name == "datakit.load.stream"]
     assert all(m.startswith("skipping unreadable sample") and "shard_00001" in m for m in logged)
     logged_ids = [m.split()[3] for m in logged]
     drawn_bad = {stream.rows.sample_id(int(r)) for r in drawn if r in (4, 5, 6, 7)}
@@ -239,7 +239,7 @@ def test_batch_contract_and_evaluation_transform(tmp_path: Path) -> None:
 
 
 def test_points_cross_in_their_stored_dtype_and_values(tmp_path: Path) -> None:
-    from datakit.augment import AugmentConfig, augment
+    from datakit.load.augment import AugmentConfig, augment
     from tests.fixtures.shards import coord_sample
 
     far = coord_sample("p", 0, 24, 40)
@@ -279,7 +279,7 @@ def test_points_cross_in_their_stored_dtype_and_values(tmp_path: Path) -> None:
 
 
 def test_direct_shard_reads_equal_zarr_and_fail_loudly(tmp_path: Path) -> None:
-    from datakit.stream import DirectArray, ShardCache
+    from datakit.load.stream import DirectArray, ShardCache
     from tests.fixtures.shards import coord_sample
 
     far = coord_sample("f", 0, 24, 40)

@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from datakit.manifest import read_manifest
-from datakit.mixture import build_mixture, mixture_metadata, parse_spec, summarize_mixture
-from datakit.storage import open_store, publish_shard
-from datakit.stream import PointMapStream
+from datakit.format.manifest import read_manifest
+from datakit.load.mixture import build_mixture, mixture_metadata, parse_spec, summarize_mixture
+from datakit.load.stream import PointMapStream
+from datakit.store.core import open_store, publish_shard
 from tests.fixtures.shards import write_dataset
 
 pytestmark = pytest.mark.filterwarnings("ignore:This DataLoader will create:UserWarning")
@@ -96,7 +96,7 @@ def test_relative_roots_resolve_against_the_mixture_location(uploaded, s3_env) -
     """A mixture kept beside its datasets with relative roots reads from wherever the tree is moved."""
     import pyarrow as pa
 
-    from datakit.manifest import read_table_at, write_table_at
+    from datakit.format.manifest import read_table_at, write_table_at
 
     spec = parse_spec(SPEC)
     absolute = build_mixture(spec, uploaded["url"], uploaded["url"] + "/abs.parquet")
@@ -131,7 +131,7 @@ def test_missing_shard_object_is_named_by_verify_and_skipped_by_the_stream(uploa
     assert len(result.problems) == 5  # the five samples of that shard, each named
     assert all(f"{url}/{gone}: no such object in bucket '{s3_env.bucket}'" in p for p in result.problems)
     stream = PointMapStream(url, 16, batch_size=7, seed=0, steps=4)
-    with caplog.at_level("WARNING", logger="datakit.stream"):
+    with caplog.at_level("WARNING", logger="datakit.load.stream"):
         batches = _take(stream, 4)
     assert all(len(b["id"]) == 7 for b in batches) and stream.skipped > 0  # substituted, counted
     table = read_manifest(url)
@@ -145,8 +145,8 @@ def test_missing_shard_object_is_named_by_verify_and_skipped_by_the_stream(uploa
 def test_one_sample_is_three_ranged_gets_once_a_shard_is_open(uploaded, s3_env, monkeypatch) -> None:
     """No per-sample metadata round trips: zarr.json and the shard indexes are read once per group, then a
     sample is its three chunks' ranged GETs (issued together when the reader batches them)."""
-    from datakit.s3store import S3Store
-    from datakit.shards import ShardReader
+    from datakit.format.shards import ShardReader
+    from datakit.store.s3 import S3Store
 
     calls: list[str] = []
     for name in ("read_bytes", "read_range", "read_ranges", "read_suffix", "size", "exists", "list"):

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from pointdit import checkpoint as ckpt
-from pointdit.train import FlowLoss, draw_time_and_noise, train
-from pointdit.train_config import load_config
+from pointdit.train import checkpoint as ckpt
+from pointdit.train.config import load_config
+from pointdit.train.trainer import FlowLoss, draw_time_and_noise, train
 from tests.fixtures.shards import procedural_dataset
 
 
@@ -132,9 +132,9 @@ def _fixed_batch(n: int = 4, res: int = 32):
 
 
 def _build(res: int = 32):
-    from pointdit.configs import get_config
-    from pointdit.flow import FlowConfig
-    from pointdit.model import build_model
+    from pointdit.model.configs import get_config
+    from pointdit.model.flow import FlowConfig
+    from pointdit.model.network import build_model
 
     torch.manual_seed(0)
     model = build_model(get_config("tiny", resolution=res))
@@ -148,7 +148,7 @@ def _build(res: int = 32):
 def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
-    from pointdit.distributed import DistInfo, wrap_model
+    from pointdit.train.distributed import DistInfo, wrap_model
 
     module = _build()
     ddp = wrap_model(module, DistInfo(rank=rank, world_size=world))
@@ -286,8 +286,8 @@ def _log(run: Path, key: str) -> list[float]:
 def test_fsdp_checkpoint_matches_ddp(fsdp_runs: Path) -> None:
     ddp, fsdp = _last(fsdp_runs / "ddp"), _last(fsdp_runs / "fsdp")
     assert ddp["step"] == fsdp["step"] == FSDP_STEPS and fsdp["config"]["run"]["parallel"] == "fsdp"
-    from pointdit.configs import get_config
-    from pointdit.model import build_model
+    from pointdit.model.configs import get_config
+    from pointdit.model.network import build_model
 
     names = list(build_model(get_config("tiny", resolution=32)).trainable_state_dict())
     assert list(fsdp["model"]) == names  # the PointDiT names, no "model." prefix, nothing left out
@@ -327,8 +327,8 @@ def test_fsdp_resume_matches_uninterrupted(fsdp_runs: Path) -> None:
 
 
 def test_fsdp_checkpoint_loads_in_one_process(fsdp_runs: Path) -> None:
-    from pointdit.flow import sample
     from pointdit.loading import load_model_from_checkpoint
+    from pointdit.model.flow import sample
 
     path = fsdp_runs / "fsdp" / "checkpoints" / "last.pt"
     state = _last(fsdp_runs / "fsdp")

@@ -26,15 +26,15 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from datakit import manifest as mf
+from datakit.convert.publish import loc, out_location, write_shard_at
 from datakit.fields import Rule, check_value
-from datakit.outlock import writer_lock
-from datakit.publish import loc, out_location, write_shard_at
+from datakit.format import manifest as mf
+from datakit.format.shard_codecs import ImageCodecSpec
+from datakit.format.shards import SHARD_FORMAT_VERSION, SHARDS_DIR, check_points_dtype, write_shard
 from datakit.schema import Sample
-from datakit.shard_codecs import ImageCodecSpec
-from datakit.shards import SHARD_FORMAT_VERSION, SHARDS_DIR, check_points_dtype, write_shard
 from datakit.sources import SampleRef, Source, get_source, parse_options
-from datakit.storage import is_url, parse_temp_name
+from datakit.store.core import is_url, parse_temp_name
+from datakit.store.lock import writer_lock
 
 PARTS_DIR = "parts"
 PLAN_FILE = "plan.json"
@@ -86,7 +86,7 @@ class ConversionReport:
 class ShardPlan:
     name: str
     refs: tuple[SampleRef, ...]
-    points_dtype: str = "float16"  # how the shard stores its samples (datakit.shards.write_shard)
+    points_dtype: str = "float16"  # how the shard stores its samples (datakit.format.shards.write_shard)
     image_codec: str = "lossless"
 
 
@@ -141,7 +141,7 @@ def _fingerprint(source: Source, plans: list[ShardPlan]) -> str:
 
 def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
     """Load, validate and write one shard; publish its part file; return rows, failures and counters."""
-    out = out_location(out)  # a directory or an object-store URL (datakit.publish)
+    out = out_location(out)  # a directory or an object-store URL (datakit.convert.publish)
     started, cpu0 = time.time(), time.process_time()
     samples: list[Sample] = []
     failures: list[dict] = []
@@ -207,13 +207,13 @@ def _load_part(out: Path | str, name: str) -> dict | None:
 def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfig, on_done) -> None:
     import ray
 
-    from datakit.ray_local import init_cluster, init_local, shutdown_local
+    from datakit.convert.ray_local import init_cluster, init_local, shutdown_local
 
     started_here = not ray.is_initialized()
     if started_here:
         if cfg.address:  # a cluster is used exactly as its operator configured it
             init_cluster(cfg.address)
-        else:  # a private session: loopback only, reaped with this driver (datakit.ray_local)
+        else:  # a private session: loopback only, reaped with this driver (datakit.convert.ray_local)
             init_local(num_cpus=cfg.workers or os.cpu_count())
     remote = ray.remote(num_cpus=1, max_retries=1)(convert_shard)
     source_ref = ray.put(source)
@@ -287,7 +287,7 @@ def remove_stale_temps(out: Path) -> list[Path]:
     """Remove the temporary shards and part files an earlier (crashed) run left under ``out``.
 
     Only called with the writer lock held, so no other conversion is writing here; only this engine's own
-    temporary names are touched (``datakit.storage``'s ``.tmp-<pid>-<uuid>-<name>`` in ``shards/`` and
+    temporary names are touched (``datakit.store.core``'s ``.tmp-<pid>-<uuid>-<name>`` in ``shards/`` and
     ``parts/``, and ``shards/.tmp-shard_*`` of earlier versions), never anything else.
     """
     removed: list[Path] = []

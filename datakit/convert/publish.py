@@ -2,8 +2,8 @@
 
 An object store has no atomic rename, so a shard is published in three steps, the same order as locally:
 
-1. the shard is written whole to a local temporary directory (``datakit.shards.write_shard``);
-2. its objects are uploaded (``datakit.storage.publish_shard``), and objects of an earlier, interrupted
+1. the shard is written whole to a local temporary directory (``datakit.format.shards.write_shard``);
+2. its objects are uploaded (``datakit.store.core.publish_shard``), and objects of an earlier, interrupted
    upload of the same shard that the new one does not have are deleted;
 3. only then the conversion writes the shard's commit object, ``parts/<shard>.json`` (the part record that
    resume already relies on), and, after every shard, ``manifest.parquet`` last.
@@ -20,9 +20,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from datakit.format.shards import SHARDS_DIR, StoredSample, write_shard
 from datakit.schema import Sample
-from datakit.shards import SHARDS_DIR, StoredSample, write_shard
-from datakit.storage import is_url, join_location, open_store, publish_shard
+from datakit.store.core import is_url, join_location, open_store, publish_shard
 
 
 def out_location(out: str | os.PathLike) -> str | Path:

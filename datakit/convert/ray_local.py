@@ -136,7 +136,7 @@ def _start_watchdog(pids: list[tuple[int, int]]) -> subprocess.Popen | None:
     if not pids or not Path("/proc").is_dir():
         return None
     dog = subprocess.Popen(
-        [sys.executable, "-m", "datakit.ray_local"],
+        [sys.executable, "-m", "datakit.convert.ray_local"],
         stdin=subprocess.PIPE,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

@@ -1,4 +1,4 @@
-"""Exact, fast array passes for the shard decoders (``datakit.shard_codecs``, ``datakit.shard_direct``).
+"""Exact, fast array passes for the shard decoders (``datakit.format.shard_codecs``, ``datakit.format.shard_direct``).
 
 Each one replaces a plain numpy pass that profiling found slow, and each is bit-identical to that pass (the
 tests compare them: tests/test_shard_decode.py): running sums along rows in blocks side by side instead of

@@ -6,7 +6,7 @@ version and the manifest format. ``failures.parquet`` has one row per sample tha
 ``excluded.parquet`` one row per sample the dataset itself excludes.
 
 Every file here is read and written by location, a local path or an object-store URL
-(``s3://bucket/prefix/manifest.parquet``), through ``datakit.storage``: a whole-object write (atomic
+(``s3://bucket/prefix/manifest.parquet``), through ``datakit.store.core``: a whole-object write (atomic
 locally, one PUT on S3), so a reader never sees half a manifest.
 """
 
@@ -24,9 +24,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from datakit.format.shards import POINTS_DTYPE, StoredSample
 from datakit.schema import Sample
-from datakit.shards import POINTS_DTYPE, StoredSample
-from datakit.storage import Store, StoreError, is_url, join_location, split_location
+from datakit.store.core import Store, StoreError, is_url, join_location, split_location
 
 MANIFEST_FORMAT_VERSION = "1"
 MANIFEST_FILE = "manifest.parquet"
@@ -170,7 +170,7 @@ def _as_parquet(location: str | Path, expected: str) -> Iterator[None]:
 def read_table_at(
     location: str | Path, columns: list[str] | None = None, expected: str = PARQUET_EXPECTED
 ) -> pa.Table:
-    """Read a parquet file from a path or URL (a URL is fetched whole, through ``datakit.storage``)."""
+    """Read a parquet file from a path or URL (a URL is fetched whole, through ``datakit.store.core``)."""
     with _as_parquet(location, expected):
         if not is_url(location):
             return pq.read_table(str(location), columns=columns)

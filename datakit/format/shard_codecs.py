@@ -5,7 +5,7 @@ points as interleaved float16 + zstd (1.03 MB a sample) and the image as raw byt
 raw PNGs. Both codecs here are lossless on what they are given (the float16 or float32 points, the uint8
 image); each is a zarr v3 array -> bytes codec, registered with zarr under its name
 (``register_zarr_codecs()``) so that zarr's own API reads the same stores, and decoded with plain numpy +
-numcodecs by the direct reader (``datakit.shard_direct``).
+numcodecs by the direct reader (``datakit.format.shard_direct``).
 
 ``datakit.pointmap`` (chunk (..., H, W, 3), float16 or float32). Per coordinate plane, the float bits (as
 unsigned integers of the same width) are predicted:
@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from datakit.array_passes import (
+from datakit.format.array_passes import (
     ChunkDecodeError,
     f16_to_f32,
     f32_to_f16,
@@ -110,7 +110,9 @@ def _predict(z32: np.ndarray, ratio: np.ndarray, dtype: np.dtype) -> np.ndarray:
     with np.errstate(over="ignore", invalid="ignore"):
         pred = z32 * ratio
     if dtype.itemsize == 2:
-        pred = f32_to_f16(pred)  # bit-identical to numpy's astype on a product (see datakit.array_passes)
+        pred = f32_to_f16(
+            pred
+        )  # bit-identical to numpy's astype on a product (see datakit.format.array_passes)
     return pred.view(_UINT[dtype.itemsize])
 
 
@@ -387,7 +389,7 @@ _CODECS: tuple[type, type] | None = None
 
 def register_zarr_codecs() -> None:
     """Register ``datakit.pointmap`` and ``datakit.image`` with zarr, so that plain ``zarr.open_group`` reads
-    format-2 shards (``datakit.shards`` does this itself before it hands a shard to zarr)."""
+    format-2 shards (``datakit.format.shards`` does this itself before it hands a shard to zarr)."""
     _zarr_codecs()
 
 

@@ -1,7 +1,7 @@
-"""The direct read path of ``datakit.shards.ShardReader``: one array of a shard in ``write_shard``'s layout,
-read through a ``datakit.storage.Store`` with numpy + numcodecs instead of zarr's generic machinery.
+"""The direct read path of ``datakit.format.shards.ShardReader``: one array of a shard in ``write_shard``'s layout,
+read through a ``datakit.store.core.Store`` with numpy + numcodecs instead of zarr's generic machinery.
 
-Kept apart from ``datakit.shards`` only for size; ``ShardReader`` there is the one reader and decides when
+Kept apart from ``datakit.format.shards`` only for size; ``ShardReader`` there is the one reader and decides when
 this path applies (``_NotDirect`` sends it to zarr's API).
 """
 
@@ -12,9 +12,9 @@ import os
 
 import numpy as np
 
-from datakit.array_passes import zstd_decode_into
-from datakit.shard_codecs import IMAGE_CODEC, POINTMAP_CODEC, decode_image, decode_points
-from datakit.storage import Store, StoreError, open_store
+from datakit.format.array_passes import zstd_decode_into
+from datakit.format.shard_codecs import IMAGE_CODEC, POINTMAP_CODEC, decode_image, decode_points
+from datakit.store.core import Store, StoreError, open_store
 
 
 class ShardCorruptError(ValueError):

@@ -12,7 +12,7 @@ Format 2 (``shard_format_version`` in the root group's attributes; format 1 shar
 * ``image``  uint8 (N, H, W, 3), codec ``datakit.image``: lossless planar delta + zstd by default, or an
   opt-in JPEG (``image_codec="jpeg:95"``); recorded in the group attributes and the manifest metadata.
 * ``points`` float16 or float32 (N, H, W, 3), codec ``datakit.pointmap`` (lossless on the stored dtype;
-  ``datakit.shard_codecs`` explains it). camera-space metres; invalid and sky pixels are 0. float16 (the
+  ``datakit.format.shard_codecs`` explains it). camera-space metres; invalid and sky pixels are 0. float16 (the
   default) rounds each coordinate to a relative error of at most 2^-11, so a stored point is within 2^-11
   ~ 4.9e-4 of its norm; ``points_dtype="float32"`` (the benchmark converters' default: far ground truth
   needs it) keeps the converter's values. A float16 group whose points would overflow (|coordinate| >
@@ -23,7 +23,7 @@ Every stored chunk ends in a crc32c (zarr's ``crc32c`` codec, inner chunk codecs
 index: a flipped byte anywhere is a ``ShardCorruptError``, never silently wrong data. Format 1 had no
 per-chunk checksum (its chunks are ``bytes`` + ``zstd``).
 
-Reading: ``ShardReader`` gets its bytes through a ``datakit.storage.Store`` (a local directory or an object
+Reading: ``ShardReader`` gets its bytes through a ``datakit.store.core.Store`` (a local directory or an object
 store): per array, its ``zarr.json`` once and its shard index once (one suffix read), then exactly one
 ranged read per sample; chunks are decoded with numpy + numcodecs (``DirectArray``), ~8x faster than zarr's
 generic path at 256. A layout it does not know goes through zarr's own API (the reference the direct path is
@@ -43,11 +43,11 @@ from typing import Any
 
 import numpy as np
 
-from datakit.array_passes import all_finite
+from datakit.format.array_passes import all_finite
+from datakit.format.shard_codecs import ImageCodecSpec, zarr_codecs
+from datakit.format.shard_direct import DirectArray, ShardCorruptError, _NotDirect
 from datakit.schema import Sample
-from datakit.shard_codecs import ImageCodecSpec, zarr_codecs
-from datakit.shard_direct import DirectArray, ShardCorruptError, _NotDirect
-from datakit.storage import Store, StoreError, atomic_dir, check_key, is_url, open_store
+from datakit.store.core import Store, StoreError, atomic_dir, check_key, is_url, open_store
 
 SHARD_FORMAT_VERSION = 2
 READABLE_FORMAT_VERSIONS = (1, 2)
@@ -208,14 +208,16 @@ class ShardReader:
             except StoreError:
                 if not is_url(self.root):
                     raise
-                self.store = None  # a URL scheme datakit.storage does not serve yet: zarr reads it
+                self.store = None  # a URL scheme datakit.store.core does not serve yet: zarr reads it
         else:
             self.store, self.root = root, root.url
         self.direct = direct
         self.capacity = capacity
         self._open: OrderedDict[tuple[str, str], tuple[Any, Any, Any]] = OrderedDict()
         self._versions: dict[str, int] = {}
-        self._lock = threading.RLock()  # the loader's read-ahead threads share one reader (datakit.prefetch)
+        self._lock = (
+            threading.RLock()
+        )  # the loader's read-ahead threads share one reader (datakit.load.prefetch)
         self._opening: dict[tuple[str, str], threading.Lock] = {}  # one opener per group, groups in parallel
 
     def _url(self, key: str) -> str:
@@ -252,7 +254,7 @@ class ShardReader:
                 pass
         import zarr
 
-        from datakit.shard_codecs import _zarr_codecs
+        from datakit.format.shard_codecs import _zarr_codecs
 
         _zarr_codecs()  # format 2's codecs must be registered before zarr opens the arrays
         g = zarr.open_group(self._url(key), mode="r")[group]

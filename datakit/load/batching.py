@@ -8,7 +8,7 @@ float32 option) -- in both cases exactly the stored values, never rounded; ``val
 pixel instead of 26 with float32 image and points. Each sample is augmented straight into its slot of the
 batch (no conversion pass, no batch-sized temporaries), and a DataLoader worker allocates the batch in shared
 memory, so only a handle is sent (points stay float16 on the worker: widening there would double their bytes
-for nothing). The trainer widens on its device with ``pointdit.batch.to_device``.
+for nothing). The trainer widens on its device with ``pointdit.train.batch.to_device``.
 
 Failures. A sample that fails to read (corrupt chunk, missing shard, wrong size or dtype) is skipped, logged
 once with its id and location, counted, and in training replaced by a deterministic substitute (the sequence's
@@ -29,12 +29,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from datakit.augment import AugmentConfig, augment_into, sample_rng
-from datakit.row_index import RowIndex
-from datakit.shards import MASK_SKY, MASK_VALID
+from datakit.format.shards import MASK_SKY, MASK_VALID
+from datakit.load.augment import AugmentConfig, augment_into, sample_rng
+from datakit.load.row_index import RowIndex
 
 # skips are the stream's to report: they are logged under its name, where users' log filters look for them
-log = logging.getLogger("datakit.stream")
+log = logging.getLogger("datakit.load.stream")
 
 POINT_DTYPES = (np.dtype("float16"), np.dtype("float32"))  # what the batch contract carries, as stored
 # a stored sample: image (H,W,3) uint8, points (H,W,3) float16 or float32, mask (H,W) uint8
@@ -140,7 +140,7 @@ def assemble_batch(
     ``shared``: allocate in shared memory (inside a DataLoader worker)."""
     n = len(row_numbers)
     # written per sample straight into the contract's layout (uint8 image, points as stored): no conversion
-    # pass and no batch-sized temporaries on the worker; pointdit.batch.to_device widens on the device
+    # pass and no batch-sized temporaries on the worker; pointdit.train.batch.to_device widens on the device
     image_t = batch_tensor((n, 3, size, size), torch.uint8, shared)
     points_t = batch_tensor((n, 3, size, size), torch.float16, shared)
     msk = np.empty((n, size, size), np.uint8)

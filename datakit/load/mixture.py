@@ -11,7 +11,7 @@ absolute path or URL of the dataset's output directory, which the row's ``shard`
 (missing datasets, renormalisation) are kept in the parquet's schema metadata under ``mixture``.
 
 Locations. ``--root`` and ``--out`` may be local paths or object-store URLs (``s3://bucket/prefix``); both
-are read and written through ``datakit.storage``. ``build_mixture`` writes every ``root`` absolute: a local
+are read and written through ``datakit.store.core``. ``build_mixture`` writes every ``root`` absolute: a local
 root as its resolved path, an object-store root as its full URL, so a mixture over ``s3://`` datasets reads
 the same on any machine that has the bucket's credentials, wherever the mixture file itself is kept. A
 reader also accepts a *relative* ``root`` (written by hand or by another tool) and resolves it against the
@@ -39,7 +39,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from datakit.fields import FieldError, Rule, check_value
-from datakit.manifest import (
+from datakit.format.manifest import (
     MANIFEST_FILE,
     PARQUET_EXPECTED,
     StoreFile,
@@ -49,7 +49,7 @@ from datakit.manifest import (
     read_table_at,
     write_table_at,
 )
-from datakit.storage import is_url, join_location, open_store, split_location
+from datakit.store.core import is_url, join_location, open_store, split_location
 
 MIXTURE_FORMAT_VERSION = "1"
 MIXTURE_META_KEY = b"mixture"

@@ -8,7 +8,7 @@ roots against the mixture file's location and reads its ``epoch_size``; a plain 
 directory) and is uniform over its rows.
 
 ``RowIndex.fingerprint`` identifies the source (sizes, components, weights, end ids) and the sequence version
-(``datakit.sequence.SEQUENCE_VERSION``) for the stream's resume check.
+(``datakit.load.sequence.SEQUENCE_VERSION``) for the stream's resume check.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from datakit.sequence import SEQUENCE_VERSION
+from datakit.load.sequence import SEQUENCE_VERSION
 
 
 def _encode(column: pa.ChunkedArray) -> tuple[np.ndarray, list[str]]:
@@ -74,7 +74,7 @@ class RowIndex:
         return self.ids[row].as_py()
 
     def location(self, row: int) -> tuple[str, str, str, int]:
-        """(root, shard, group, index) of a row: the arguments of ``datakit.shards.ShardCache.read``."""
+        """(root, shard, group, index) of a row: the arguments of ``datakit.format.shards.ShardCache.read``."""
         return (
             self.roots[self.root_code[row]],
             self.shards[self.shard_code[row]],
@@ -85,12 +85,12 @@ class RowIndex:
 
 def load_rows(source: str | Path) -> RowIndex:
     """Read a mixture parquet, a manifest parquet or a conversion output directory into a ``RowIndex``."""
-    from datakit.manifest import read_table_at, resolve_manifest
+    from datakit.format.manifest import read_table_at, resolve_manifest
 
     p = resolve_manifest(source)  # a file, a conversion's directory, or a URL (s3://.../manifest.parquet)
     if "://" not in p and not Path(p).exists():
         raise FileNotFoundError(f"no manifest or mixture at {p}")
-    from datakit.mixture import read_parquet_schema
+    from datakit.load.mixture import read_parquet_schema
 
     schema = read_parquet_schema(p)  # a non-parquet file is described, not "Parquet file size is 5 bytes"
     names = set(schema.names)
@@ -104,7 +104,7 @@ def load_rows(source: str | Path) -> RowIndex:
     if n == 0:
         raise ValueError(f"{p}: has no rows")
     if is_mixture:
-        from datakit.mixture import resolve_root
+        from datakit.load.mixture import resolve_root
 
         root_code, roots = _encode(table.column("root"))
         roots = [resolve_root(r, p) for r in roots]  # relative roots: against the mixture's location
@@ -113,7 +113,7 @@ def load_rows(source: str | Path) -> RowIndex:
         weights = np.zeros(len(comps))
         first = np.unique(comp_code, return_index=True)[1]
         weights[comp_code[first]] = wcol[first]
-        from datakit.mixture import mixture_metadata
+        from datakit.load.mixture import mixture_metadata
 
         epoch = int(mixture_metadata(p, schema).get("epoch_size") or n)
     else:

@@ -1,6 +1,6 @@
 """A manifest's samples, read back through the one shard reader: ``read_sample`` / ``iter_samples``.
 
-It sits above both ``datakit.manifest`` (which rows exist, where their shards are) and ``datakit.shards`` (how
+It sits above both ``datakit.format.manifest`` (which rows exist, where their shards are) and ``datakit.format.shards`` (how
 a row's arrays are stored), so neither of those has to import the other's reader to serve the other side.
 """
 
@@ -9,10 +9,10 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-from datakit.manifest import location_parent, read_manifest, resolve_manifest
-from datakit.mixture import resolve_root
+from datakit.format.manifest import location_parent, read_manifest, resolve_manifest
+from datakit.format.shards import ShardReader, sample_from_row
+from datakit.load.mixture import resolve_root
 from datakit.schema import Sample
-from datakit.shards import ShardReader, sample_from_row
 
 __all__ = ["iter_samples", "read_sample"]
 

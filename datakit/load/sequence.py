@@ -1,6 +1,6 @@
 """The stream's sequence: global position -> manifest row, a pure function of (rows, seed, mode, position).
 
-The stream (``datakit.stream``) is a sequence of *global positions* g = 0, 1, 2, ... Each position names one
+The stream (``datakit.load.stream``) is a sequence of *global positions* g = 0, 1, 2, ... Each position names one
 manifest row:
 
 * a mixture of two or more datasets (mode ``draws``): weighted draws with replacement. Positions come in blocks
@@ -16,7 +16,7 @@ resumed run recomputes exactly the rows an uninterrupted one would have read. A 
 replaced by ``Sequence.substitute``, itself a pure function of (seed, position, attempt), so damaged data keeps
 the sequence reproducible. Every generator is derived by ``datakit.seeding`` from the seed and a tag naming its
 purpose. ``SEQUENCE_VERSION`` names this function: a saved stream position is only valid under the version it
-was counted in (it is part of the source fingerprint, ``datakit.row_index.RowIndex.fingerprint``).
+was counted in (it is part of the source fingerprint, ``datakit.load.row_index.RowIndex.fingerprint``).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ _TAG_DRAW, _TAG_EPOCH, _TAG_SUBSTITUTE = 0xD7A3, 0xE90C, 0x5B57
 
 
 class SequenceRows(Protocol):
-    """What the sequence reads of a ``datakit.row_index.RowIndex``: the rows of each component and its weight.
+    """What the sequence reads of a ``datakit.load.row_index.RowIndex``: the rows of each component and its weight.
 
     A protocol rather than the class itself, so that the row index can name this module's version in its
     fingerprint without an import cycle, and a test can hand the sequence a few rows of its own."""

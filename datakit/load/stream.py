@@ -1,9 +1,9 @@
 """The streaming loader: a torch ``IterableDataset`` of augmented S x S batches over a mixture or one manifest.
 
-The stream in four rooms: ``datakit.row_index`` reads the manifest or mixture into compact columns
-(``RowIndex``, ``load_rows``); ``datakit.sequence`` maps each global position g = 0, 1, 2, ... to a row, a pure
+The stream in four rooms: ``datakit.load.row_index`` reads the manifest or mixture into compact columns
+(``RowIndex``, ``load_rows``); ``datakit.load.sequence`` maps each global position g = 0, 1, 2, ... to a row, a pure
 function of (source, seed, g) (``Sequence``: weighted draws for a mixture, epoch permutations for one dataset,
-every row once in order for evaluation); ``datakit.batching`` assembles one batch of the contract and replaces
+every row once in order for evaluation); ``datakit.load.batching`` assembles one batch of the contract and replaces
 unreadable samples; this module splits the positions over ranks and workers, reads, and keeps the position.
 
 Batches. Global batch t holds positions [t * B, (t + 1) * B) (B = ``batch_size`` per rank). Rank r takes the
@@ -28,27 +28,27 @@ was consumed when told: ``for batch in stream.loader(num_workers=W)`` does it, o
 stream counts by itself).
 
 Failures. An unreadable sample is skipped, logged once, counted and replaced by a deterministic substitute
-(evaluation drops it; ``datakit.batching`` says how). ``batch["skipped"]`` is the producing worker's cumulative
+(evaluation drops it; ``datakit.load.batching`` says how). ``batch["skipped"]`` is the producing worker's cumulative
 count, ``stream.skipped`` the rank's total (as far as observed).
 
 Epochs. ``epoch_size`` is the mixture spec's ``epoch_size`` if set, else the total number of rows (sum of
 N_d); ``steps_per_epoch = epoch_size // (batch_size * world_size)`` is what a trainer converts epochs with.
 For a single dataset an epoch of steps is (up to the remainder) one permutation.
 
-Batch contract (what crosses the DataLoader's process boundary, assembled by ``datakit.batching``): ``image``
+Batch contract (what crosses the DataLoader's process boundary, assembled by ``datakit.load.batching``): ``image``
 (B,3,S,S) **uint8** RGB 0..255; ``points`` (B,3,S,S) camera-space metres in **float16**, or float32 when any
 sample of the batch is stored as float32 -- exactly the stored values; ``valid`` / ``sky`` (B,S,S) bool;
 ``id`` / ``dataset`` list[str], ``step`` (per-rank batch index), ``skipped`` (the producing process's
 cumulative skip count), ``worker``, ``pid``. A DataLoader worker allocates each batch in shared memory, so
-only a handle is sent; the trainer widens on its device with ``pointdit.batch.to_device`` (pinned,
+only a handle is sent; the trainer widens on its device with ``pointdit.train.batch.to_device`` (pinned,
 non-blocking copies; image / 255 -> float32 in [0,1], points -> float32). In evaluation the last batch of a
 rank may be short, and ranks may differ by one batch.
 
 Reading. Shards are opened lazily inside each worker process (re-opened after a fork, never in
-``__init__``) by ``datakit.shards``' one reader (``ShardCache``: a ``ShardReader`` per dataset root; one
+``__init__``) by ``datakit.format.shards``' one reader (``ShardCache``: a ``ShardReader`` per dataset root; one
 ranged read, a checksum and one decode per array). A checksum mismatch or non-finite points raise there,
 so such a sample is skipped like any other unreadable one. With ``prefetch`` > 0 a worker reads its next
-batches' rows ahead in a small thread pool (``datakit.prefetch``), which changes nothing in what is read.
+batches' rows ahead in a small thread pool (``datakit.load.prefetch``), which changes nothing in what is read.
 """
 
 from __future__ import annotations
@@ -61,22 +61,22 @@ from typing import Any
 import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from datakit.augment import DEFAULT_TRAIN_PRESET, AugmentConfig
-from datakit.batching import Skips, assemble_batch, check_stored, read_or_substitute
-from datakit.prefetch import ReadAhead
-from datakit.row_index import RowIndex, load_rows
-from datakit.sequence import DRAW_BLOCK, SEQUENCE_VERSION, Sequence
-from datakit.shards import MASK_SKY, MASK_VALID, DirectArray, ShardCache  # noqa: F401 - re-exported
+from datakit.format.shards import MASK_SKY, MASK_VALID, DirectArray, ShardCache  # noqa: F401 - re-exported
+from datakit.load.augment import DEFAULT_TRAIN_PRESET, AugmentConfig
+from datakit.load.batching import Skips, assemble_batch, check_stored, read_or_substitute
+from datakit.load.prefetch import ReadAhead
+from datakit.load.row_index import RowIndex, load_rows
+from datakit.load.sequence import DRAW_BLOCK, SEQUENCE_VERSION, Sequence
 
 
 class PointMapStream(IterableDataset):
     """Batches of the contract in the module docstring: ``image`` (B,3,S,S) uint8, ``points`` (B,3,S,S) float16
     (float32 when a sample is stored so) camera-space metres, ``valid`` / ``sky`` (B,S,S) bool, ``id`` /
-    ``dataset`` list[str], plus ``step``, ``skipped``, ``worker`` and ``pid``. ``pointdit.batch.to_device``
+    ``dataset`` list[str], plus ``step``, ``skipped``, ``worker`` and ``pid``. ``pointdit.train.batch.to_device``
     turns one into float32 tensors on the trainer's device.
 
     ``source``: a mixture parquet (``datakit mix``), a manifest parquet or a conversion output directory.
-    ``augment``: an ``AugmentConfig``, a preset name (``datakit.augment.PRESETS``) or None (training:
+    ``augment``: an ``AugmentConfig``, a preset name (``datakit.load.augment.PRESETS``) or None (training:
     ``DEFAULT_TRAIN_PRESET``, stage2, which at S = 256 on 320x240 SceneNet is exactly stage 1); ignored in evaluation
     (``train=False``: shorter side to S, centre crop, every row once in order; the last batch may be short).
     ``rows``: evaluation only, the manifest rows to read, in this order (default: every row).
@@ -131,7 +131,7 @@ class PointMapStream(IterableDataset):
         # open shard groups kept per process: locally each holds file descriptors (64); on an object store
         # only its small indexes, and reopening one costs round trips (4096)
         self.shard_cache = int(shard_cache) if shard_cache is not None else (4096 if remote else 64)
-        # batches read ahead per worker (datakit.prefetch); default: 2 from an object store, 0 from local disk
+        # batches read ahead per worker (datakit.load.prefetch); default: 2 from an object store, 0 from local disk
         self.prefetch = int(prefetch) if prefetch is not None else (2 if remote else 0)
         self.eval_rows = None if rows is None else np.asarray(rows, np.int64).reshape(-1)
         if self.eval_rows is not None:
@@ -157,7 +157,7 @@ class PointMapStream(IterableDataset):
         self._skipped_base = 0
         self._observed: dict[tuple[int, int], int] = {}
         self._pid = os.getpid()
-        self._skips = Skips()  # this process's unreadable rows and skip count (datakit.batching)
+        self._skips = Skips()  # this process's unreadable rows and skip count (datakit.load.batching)
         self._cache: ShardCache | None = None
         self._sequence: Sequence | None = None
 

@@ -1,5 +1,5 @@
 """Readers (and fixture writers) for array container files: HDF5 (Hypersim), MATLAB v5 / v7.3 (EDEN, NYUv2) and
-PFM. Same contract as :mod:`datakit.codecs` (which re-exports them): every failure is a :class:`CodecError`
+PFM. Same contract as :mod:`datakit.raw.codecs` (which re-exports them): every failure is a :class:`CodecError`
 naming the file; arrays come back C-contiguous, float16 as float32."""
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ import h5py
 import numpy as np
 import scipy.io
 
-from datakit.codec_base import CodecError, PathLike, require_file
-from datakit.codec_base import check_writer_array as _as_array
-from datakit.codec_base import ensure_parent as _ensure_parent
-from datakit.codec_base import read_bytes as _read_bytes
+from datakit.raw.codec_base import CodecError, PathLike, require_file
+from datakit.raw.codec_base import check_writer_array as _as_array
+from datakit.raw.codec_base import ensure_parent as _ensure_parent
+from datakit.raw.codec_base import read_bytes as _read_bytes
 
 __all__ = ["read_hdf5", "read_mat", "read_pfm", "write_hdf5", "write_mat_v5", "write_mat_v73", "write_pfm"]
 

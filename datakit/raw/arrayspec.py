@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datakit.codec_base import CodecError, PathLike
+from datakit.raw.codec_base import CodecError, PathLike
 
 __all__ = ["ArraySpec"]
 

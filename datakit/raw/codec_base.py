@@ -1,5 +1,5 @@
 """What every file reader of datakit shares: the error that names the file, and the checks that give a missing
-file's real cause. Kept apart so the codec modules (``datakit.codecs``, ``datakit.arrayfiles``) import it without
+file's real cause. Kept apart so the codec modules (``datakit.raw.codecs``, ``datakit.raw.arrayfiles``) import it without
 importing each other."""
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ author fixtures in exactly the dataset's own encoding (byte order, channel order
 Conventions: images come back in RGB(A) order (OpenCV's BGR is an implementation detail kept inside this module);
 arrays are C-contiguous; float depth comes back as float32. Paths may be ``str`` or ``os.PathLike`` and may contain
 non-ASCII characters (OpenCV's ``imread`` cannot open those on every platform, so files are read as bytes and
-decoded with ``imdecode``). The array containers (HDF5, MATLAB, PFM) live in :mod:`datakit.arrayfiles` and the
-shared error and file checks in :mod:`datakit.codec_base`; both are re-exported here, so ``datakit.codecs`` stays
+decoded with ``imdecode``). The array containers (HDF5, MATLAB, PFM) live in :mod:`datakit.raw.arrayfiles` and the
+shared error and file checks in :mod:`datakit.raw.codec_base`; both are re-exported here, so ``datakit.raw.codecs`` stays
 the one import for every reader.
 """
 
@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import OpenEXR
 
-from datakit.arrayfiles import (
+from datakit.raw.arrayfiles import (
     read_hdf5,
     read_mat,
     read_pfm,
@@ -35,10 +35,10 @@ from datakit.arrayfiles import (
     write_mat_v73,
     write_pfm,
 )
-from datakit.codec_base import CodecError, PathLike, require_file
-from datakit.codec_base import check_writer_array as _as_array
-from datakit.codec_base import ensure_parent as _ensure_parent
-from datakit.codec_base import read_bytes as _read_bytes
+from datakit.raw.codec_base import CodecError, PathLike, require_file
+from datakit.raw.codec_base import check_writer_array as _as_array
+from datakit.raw.codec_base import ensure_parent as _ensure_parent
+from datakit.raw.codec_base import read_bytes as _read_bytes
 
 __all__ = [
     "CodecError",

@@ -29,9 +29,9 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from datakit.arrayspec import ArraySpec
-from datakit.codecs import read_npy, read_png_rgb, read_png_u8
 from datakit.geometry import corner_k, points_from_depth
+from datakit.raw.arrayspec import ArraySpec
+from datakit.raw.codecs import read_npy, read_png_rgb, read_png_u8
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
@@ -47,7 +47,7 @@ from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Check, Discovery, Sa
 CALIB = "calib_00-02.xml"
 
 
-DISP_SPEC = ArraySpec(  # the dataset's encoding, checked after every decode (datakit.arrayspec)
+DISP_SPEC = ArraySpec(  # the dataset's encoding, checked after every decode (datakit.raw.arrayspec)
     "Booster disparity",
     kinds="f",
     ndim=(2, 3),

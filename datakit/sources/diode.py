@@ -28,9 +28,9 @@ from typing import Literal
 
 import numpy as np
 
-from datakit.arrayspec import ArraySpec
-from datakit.codecs import read_npy, read_png_rgb
 from datakit.geometry import corner_k, intrinsics_matrix, points_from_depth
+from datakit.raw.arrayspec import ArraySpec
+from datakit.raw.codecs import read_npy, read_png_rgb
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (
@@ -46,7 +46,7 @@ from datakit.sources.base import FINITE, POSITIVE, POSITIVE_OR_INF, Check, Disco
 DOMAINS = ("indoors", "outdoor")
 
 
-DEPTH_SPEC = ArraySpec(  # the devkit's encoding, checked after every decode (datakit.arrayspec)
+DEPTH_SPEC = ArraySpec(  # the devkit's encoding, checked after every decode (datakit.raw.arrayspec)
     "DIODE depth",
     kinds="f",
     ndim=(2, 3),

@@ -51,9 +51,9 @@ from typing import Any
 
 import numpy as np
 
-from datakit.arrayspec import ArraySpec
-from datakit.codecs import read_json_gz, read_png_float16, read_png_rgb
 from datakit.geometry import PixelConvention, intrinsics_matrix, points_from_depth, to_corner_intrinsics
+from datakit.raw.arrayspec import ArraySpec
+from datakit.raw.codecs import read_json_gz, read_png_float16, read_png_rgb
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import NON_NEGATIVE, Discovery, Excluded, SampleRef, Source

@@ -11,7 +11,7 @@ symmetry) the right; both cameras are separate samples. The scene id is ``<scene
 Encoding: MATLAB ``.mat``, variable ``Depth`` (``depth_key``), a 3-D array whose channel 0 (``depth_channel``) is
 the depth map (2-D arrays are accepted). The files may be MATLAB v5 (scipy) or v7.3 (HDF5); the version is read
 from the header, never from the extension, and v7.3 arrays are transposed back from column-major (handled by
-``datakit.codecs.read_mat``). Units metres (UNVERIFIED, ``depth_scale`` = 1), planar z (UNVERIFIED, ``depth_kind``
+``datakit.raw.codecs.read_mat``). Units metres (UNVERIFIED, ``depth_scale`` = 1), planar z (UNVERIFIED, ``depth_kind``
 = "z"; CUT3R treats it as metric planar depth).
 
 Intrinsics: ``cam_matrix/.../<basename>.mat`` variable ``K_L`` (SINGLE), ``K_R`` for the right camera
@@ -49,9 +49,9 @@ from typing import Literal
 
 import numpy as np
 
-from datakit.arrayspec import ArraySpec
-from datakit.codecs import read_mat, read_png_rgb
 from datakit.geometry import DepthKind, corner_k, points_from_depth
+from datakit.raw.arrayspec import ArraySpec
+from datakit.raw.codecs import read_mat, read_png_rgb
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import NON_NEGATIVE, POSITIVE, Discovery, SampleRef, Source

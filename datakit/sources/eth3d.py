@@ -33,8 +33,8 @@ from typing import Literal
 
 import numpy as np
 
-from datakit.codecs import read_image_rgb
 from datakit.geometry import camera_rays, corner_k, intrinsics_matrix, pixel_grid, points_from_rays
+from datakit.raw.codecs import read_image_rgb
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (

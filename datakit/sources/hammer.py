@@ -27,8 +27,8 @@ from typing import Literal
 
 import numpy as np
 
-from datakit.codecs import read_png_rgb, read_png_u16
 from datakit.geometry import corner_k, intrinsics_matrix, points_from_depth
+from datakit.raw.codecs import read_png_rgb, read_png_u16
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (

@@ -63,9 +63,9 @@ from typing import Literal
 
 import numpy as np
 
-from datakit.arrayspec import ArraySpec
-from datakit.codecs import read_hdf5
 from datakit.geometry import points_from_rays, rays_from_matrix
+from datakit.raw.arrayspec import ArraySpec
+from datakit.raw.codecs import read_hdf5
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import Discovery, Excluded, SampleRef, Source
@@ -91,7 +91,7 @@ TONEMAP_PERCENTILE = 90.0
 TONEMAP_TARGET = 0.8
 TONEMAP_GAMMA = 1.0 / 2.2
 TONEMAP_EPS = 1e-4
-DEPTH_SPEC = ArraySpec(  # checked after every decode (datakit.arrayspec); HDF5 data has no checksum
+DEPTH_SPEC = ArraySpec(  # checked after every decode (datakit.raw.arrayspec); HDF5 data has no checksum
     "Hypersim depth_meters",
     finite_range=(1e-4, 1e5),
     nan_ok=True,

@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from datakit.codecs import exr_channels, read_exr_channel, read_png_rgb
 from datakit.geometry import PixelConvention, intrinsics_matrix, points_from_depth, to_corner_intrinsics
+from datakit.raw.codecs import exr_channels, read_exr_channel, read_png_rgb
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import FINITE, POSITIVE, POSITIVE_OR_INF, Discovery, Excluded, SampleRef, Source

@@ -55,9 +55,9 @@ from typing import Literal
 
 import numpy as np
 
-from datakit.arrayspec import ArraySpec
-from datakit.codecs import exr_channels, read_exr_channel, read_json, read_png_rgb
 from datakit.geometry import PixelConvention, intrinsics_matrix, points_from_depth, to_corner_intrinsics
+from datakit.raw.arrayspec import ArraySpec
+from datakit.raw.codecs import exr_channels, read_exr_channel, read_json, read_png_rgb
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import POSITIVE, POSITIVE_OR_INF, Discovery, SampleRef, Source

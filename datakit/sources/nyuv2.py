@@ -48,9 +48,9 @@ from typing import Literal
 import h5py
 import numpy as np
 
-from datakit.arrayspec import ArraySpec
-from datakit.codecs import read_mat, read_png_rgb, read_png_u16, require_file
 from datakit.geometry import corner_k, intrinsics_matrix, points_from_depth
+from datakit.raw.arrayspec import ArraySpec
+from datakit.raw.codecs import read_mat, read_png_rgb, read_png_u16, require_file
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._benchmarks import (

@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from datakit.codecs import read_json, read_png_rgb, read_png_u16
 from datakit.geometry import PixelConvention, corner_k, intrinsics_matrix, points_from_depth
+from datakit.raw.codecs import read_json, read_png_rgb, read_png_u16
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import (

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from datakit.codecs import CodecError, read_json, read_png_rgb, read_png_u8, read_png_u16
 from datakit.geometry import DepthKind, backproject, intrinsics_matrix, to_corner_intrinsics
+from datakit.raw.codecs import CodecError, read_json, read_png_rgb, read_png_u8, read_png_u16
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import POSITIVE, Discovery, SampleRef, Source

@@ -47,7 +47,6 @@ from typing import Literal
 
 import numpy as np
 
-from datakit.codecs import read_image_rgb, read_png_u16
 from datakit.geometry import (
     DepthKind,
     PixelConvention,
@@ -56,6 +55,7 @@ from datakit.geometry import (
     points_from_rays,
     to_corner_intrinsics,
 )
+from datakit.raw.codecs import read_image_rgb, read_png_u16
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import NON_NEGATIVE, POSITIVE, Check, Discovery, SampleRef, Source

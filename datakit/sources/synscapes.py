@@ -37,8 +37,6 @@ from typing import Literal
 
 import numpy as np
 
-from datakit.arrayspec import ArraySpec
-from datakit.codecs import read_exr_channel, read_json, read_png_rgb, read_png_u8
 from datakit.geometry import (
     PixelConvention,
     intrinsics_matrix,
@@ -46,6 +44,8 @@ from datakit.geometry import (
     resize_intrinsics,
     to_corner_intrinsics,
 )
+from datakit.raw.arrayspec import ArraySpec
+from datakit.raw.codecs import read_exr_channel, read_json, read_png_rgb, read_png_u8
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import check_hw, list_files, natural_key, rel

@@ -44,9 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
-from datakit.arrayspec import ArraySpec
-from datakit.codecs import read_npy, read_png_rgb
 from datakit.geometry import PixelConvention, corner_k, intrinsics_matrix, points_from_depth
+from datakit.raw.arrayspec import ArraySpec
+from datakit.raw.codecs import read_npy, read_png_rgb
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import (

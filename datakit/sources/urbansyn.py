@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datakit.codecs import exr_channels, read_exr_channel, read_json, read_png_rgb, read_png_u8
 from datakit.geometry import DepthKind, PixelConvention, corner_k, intrinsics_matrix, points_from_depth
+from datakit.raw.codecs import exr_channels, read_exr_channel, read_json, read_png_rgb, read_png_u8
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import check_hw, list_files, natural_key, rel

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datakit.codecs import read_image_rgb, read_png_labels_rgb, read_png_u16
 from datakit.geometry import PixelConvention, corner_k, intrinsics_matrix, points_from_depth
+from datakit.raw.codecs import read_image_rgb, read_png_labels_rgb, read_png_u16
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources._common_ii import check_hw, list_files, natural_key, rel

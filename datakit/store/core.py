@@ -3,11 +3,11 @@
 Every datakit reader and writer that touches shards, manifests or mixtures goes through a ``Store`` so that
 the same code serves a laptop's disk and a cluster's object store. Paths inside a store are relative,
 ``/``-separated keys (``shards/shard_00003.zarr/r512x512/points/c/0/0/0/0``); a key that would leave the
-store's root (``..``, an absolute path, a backslash) is refused once, for every caller (``datakit.store_keys``).
+store's root (``..``, an absolute path, a backslash) is refused once, for every caller (``datakit.store.keys``).
 
 The interface is deliberately the object store's, not the file system's: whole-object writes, ranged reads,
 listing by prefix, deletion. There is no rename: publishing is "write the objects, then a small commit
-object" (see ``datakit.convert``), which works the same on both.
+object" (see ``datakit.convert.engine``), which works the same on both.
 
 Object stores are configured by the standard environment alone (``AWS_ENDPOINT_URL``, ``AWS_ACCESS_KEY_ID``,
 ``AWS_SECRET_ACCESS_KEY``, ``AWS_DEFAULT_REGION``); no project-specific flag is needed.
@@ -24,7 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO, Protocol, runtime_checkable
 
-from datakit.store_keys import StoreError, check_key, is_url
+from datakit.store.keys import StoreError, check_key, is_url
 
 __all__ = [
     "LocalStore",
@@ -231,7 +231,7 @@ def open_store(root: str | os.PathLike) -> Store:
         return LocalStore(root)
     scheme = root.split("://", 1)[0]
     if scheme in ("s3", "s3a"):
-        from datakit.s3store import S3Store
+        from datakit.store.s3 import S3Store
 
         return S3Store(root)
     raise StoreError(f"{root}: unsupported storage scheme {scheme}:// (datakit reads local paths and s3://)")

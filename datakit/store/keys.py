@@ -2,7 +2,7 @@
 
 A key is a relative, ``/``-separated path inside a store's root; one that would leave the root (``..``, an
 absolute path, a backslash, a drive letter, a URL) is refused here, once, for every caller and backend. Kept
-apart from ``datakit.storage`` so that a backend (``datakit.s3store``) can use it without importing the module
+apart from ``datakit.store.core`` so that a backend (``datakit.store.s3``) can use it without importing the module
 that picks backends (which imports the backends in turn).
 """
 

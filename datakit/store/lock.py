@@ -27,7 +27,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from datakit.processes import pid_alive
-from datakit.storage import Store, is_url, open_store
+from datakit.store.core import Store, is_url, open_store
 
 LOCK_NAME = ".writer.lock"
 

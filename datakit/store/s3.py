@@ -1,4 +1,4 @@
-"""``S3Store``: the ``datakit.storage.Store`` interface over an S3-protocol object store (fsspec + s3fs).
+"""``S3Store``: the ``datakit.store.core.Store`` interface over an S3-protocol object store (fsspec + s3fs).
 
 Why s3fs and not obstore (``docs/decisions.md``, measured by ``pipelines/bench_object_store.py``): against
 the local S3 server both spend about the same per ranged GET, but obstore's runtime hangs in a process
@@ -24,7 +24,7 @@ import os
 import threading
 from typing import Any
 
-from datakit.store_keys import StoreError, check_key
+from datakit.store.keys import StoreError, check_key
 
 _ENDPOINT_VARS = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL")
 _CONFIG_VARS = (

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from datakit.codecs import write_json, write_png_rgb, write_png_u8, write_png_u16
+from datakit.raw.codecs import write_json, write_png_rgb, write_png_u8, write_png_u16
 from datakit.synth.config import RenderedScene, SynthConfig
 from datakit.synth.layout import (
     CONFIG_FILE,

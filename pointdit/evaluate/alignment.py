@@ -4,7 +4,7 @@
   utils3d's ``masked_nearest_resize``); the metrics then use every valid full-resolution pixel.
 * Points: one scale and an xyz shift minimising sum_i w_i |s p_i + t - q_i|_1 with w = 1/|q|; depth: scale and
   shift minimising sum_i w_i |a d_i + b - g_i| with w = 1/g. Both by MoGe's anchor search, solved exactly and
-  fast in ``pointdit.anchor_search``.
+  fast in ``pointdit.evaluate.anchor_search``.
 
 The public functions take numpy arrays or torch tensors and check them once; ``align_points`` / ``align_depth``
 take checked samples (``lowres_samples``) and return tensors on their device, which is what the evaluator uses: on
@@ -19,8 +19,8 @@ import math
 import numpy as np
 import torch
 
-from pointdit.anchor_search import RATIO_EPS, anchor_search, weighted_l1_scale
-from pointdit.metric_inputs import (
+from pointdit.evaluate.anchor_search import RATIO_EPS, anchor_search, weighted_l1_scale
+from pointdit.evaluate.metric_inputs import (
     ArrayLike,
     as_float64,
     as_tensor,

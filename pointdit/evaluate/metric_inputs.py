@@ -1,6 +1,6 @@
 """Input conversion and validation shared by the alignment and the metric entry points.
 
-The public functions of ``pointdit.alignment`` and ``pointdit.metrics`` accept numpy arrays or torch tensors and
+The public functions of ``pointdit.evaluate.alignment`` and ``pointdit.evaluate.metrics`` accept numpy arrays or torch tensors and
 check them here, once, before any computation; the formulas and the search behind them then assume clean input
 (float64 tensors on one device, finite values inside the mask). Every error names the sample when one is given.
 """

@@ -3,7 +3,7 @@
 The protocol is written down in docs/metrics.md (sections 1.6 and 2); this module is its code form, MoGe-style:
 the formulas are short pure functions of the valid pixels' values (float64 tensors, already checked), and the
 entry points (``point_metrics``, ``depth_metrics``, ``boundary_f1``, ``evaluate_sample``) check their inputs once
-and call them. The alignment (MoGe's 64 x 64 sample set and exact anchor search) lives in ``pointdit.alignment``;
+and call them. The alignment (MoGe's 64 x 64 sample set and exact anchor search) lives in ``pointdit.evaluate.alignment``;
 its public names are re-exported here.
 
 * Boundary F1 follows Depth Pro's ``SI_boundary_F1`` (inverse-depth ratios of 4-neighbours, direction-averaged
@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pointdit.alignment import (
+from pointdit.evaluate.alignment import (
     LOWRES_SIZE,
     RATIO_EPS,
     align_depth,
@@ -32,7 +32,7 @@ from pointdit.alignment import (
     weighted_l1_scale,
     weighted_median,
 )
-from pointdit.metric_inputs import (
+from pointdit.evaluate.metric_inputs import (
     ArrayLike,
     as_float64,
     as_mask,

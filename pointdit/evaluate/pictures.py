@@ -4,7 +4,7 @@
 ones, each as a row RGB | GT z | aligned predicted z | error (``pointdit.visualize.prediction_grid``) under a
 label with its rank, Rel^p and id (``datakit.label_band``, the one text style of every picture). The
 prediction is shown after the same affine alignment the metrics use, so the picture and the score agree.
-Reading and predicting the chosen samples is the evaluation loop's job (``pointdit.evaluate``).
+Reading and predicting the chosen samples is the evaluation loop's job (``pointdit.evaluate.runner``).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def best_worst_grid(
     """uint8 picture of the chosen samples: ``images`` (N,3,S,S) in [0,1], ``gt`` / ``pred`` (N,S,S,3) float32
     (the prediction in its normalised frame), ``valid`` (N,S,S) bool, in the order of ``chosen``."""
     from datakit import label_band
-    from pointdit.alignment import align_points_affine
+    from pointdit.evaluate.alignment import align_points_affine
     from pointdit.visualize import prediction_grid
 
     if not len(chosen) == len(images) == len(gt) == len(pred) == len(valid):

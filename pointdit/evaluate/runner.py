@@ -1,7 +1,7 @@
 """Benchmark evaluation: the loader's evaluation pass, predict, align (MoGe), score (paper Tables 7-9).
 
 For every benchmark of the eval spec and every (init, steps, seed) setting, each sample is predicted from
-the same network, aligned to the ground truth (``pointdit.alignment``) and scored (``pointdit.metrics``) at
+the same network, aligned to the ground truth (``pointdit.evaluate.alignment``) and scored (``pointdit.evaluate.metrics``) at
 full working resolution on every GT-valid pixel (``evaluate_sample``: points with scale + xyz shift, depth = z
 of the prediction with its own scale + shift). BF1 is computed on the benchmarks whose data carries the
 ``bf1`` flag (HAMMER, iBims-1, Booster; ``eval_setup.data_bf1``), or on all with ``bf1_everywhere``.
@@ -10,7 +10,7 @@ The prediction's sky filter (norm > 2.9) is not applied: like MoGe's, the protoc
 
 Pixels. Samples come from ``PointMapStream(train=False)`` (``eval_setup.eval_stream``), the training loader in
 evaluation mode: shorter side to S, centre crop, nearest neighbour for points and masks, every row once in
-order; batches of uint8 image / float16 points, widened on the device by ``pointdit.batch.to_device``. The
+order; batches of uint8 image / float16 points, widened on the device by ``pointdit.train.batch.to_device``. The
 ground truth is therefore exactly the stored points at the evaluation resolution, and training and
 evaluation see the same pixels by construction. A sample the loader cannot read is dropped from its batch,
 counted (``skipped_unreadable``) and named in the report, never scored.
@@ -26,9 +26,9 @@ Outputs under ``cfg.out``:
   fingerprint of what determines them (checkpoint file, resolution, settings, limit, weights, the benchmark's
   manifest file). A rerun with the same fingerprint reuses the file; anything else recomputes that
   benchmark only. So an interrupted evaluation resumes at the first unfinished benchmark.
-* ``report.md``, ``summary.json`` / ``summary.csv`` and ``per_sample.csv`` (``pointdit.eval_tables``).
+* ``report.md``, ``summary.json`` / ``summary.csv`` and ``per_sample.csv`` (``pointdit.evaluate.tables``).
 * ``<name>_best3_worst3.png``: the three best and three worst samples of each benchmark by Rel^p under the
-  first setting (``pointdit.eval_pictures``).
+  first setting (``pointdit.evaluate.pictures``).
 
 Timing is the median over batches of (wall time of one batched sampler call) / (batch size), encoder
 included, after one untimed warm-up call per step count and benchmark, with CUDA synchronised around it.
@@ -50,9 +50,9 @@ import numpy as np
 import torch
 
 from datakit import atomic_write, torch_seed
-from pointdit.batch import to_device
-from pointdit.eval_pictures import best_worst_grid, choose_best_worst
-from pointdit.eval_setup import (  # noqa: F401 - re-exported: the evaluation's public names live here too
+from pointdit.evaluate.metrics import evaluate_sample
+from pointdit.evaluate.pictures import best_worst_grid, choose_best_worst
+from pointdit.evaluate.setup import (  # noqa: F401 - re-exported: the evaluation's public names live here too
     ALL_METRICS,
     BASELINE_LABEL,
     DISPLAY_NAMES,
@@ -70,10 +70,10 @@ from pointdit.eval_setup import (  # noqa: F401 - re-exported: the evaluation's 
     eval_stream,
     resolve_benchmarks,
 )
-from pointdit.eval_tables import EvalReport, summarize, write_tables
-from pointdit.flow import FlowConfig, sample
+from pointdit.evaluate.tables import EvalReport, summarize, write_tables
 from pointdit.loading import checkpoint_identity, flow_config_from_state, load_model_from_checkpoint
-from pointdit.metrics import evaluate_sample
+from pointdit.model.flow import FlowConfig, sample
+from pointdit.train.batch import to_device
 
 # Device types on which precision="bf16" autocasts the network (CPU bf16 matmuls are slow; tests add "cpu").
 BF16_AUTOCAST_DEVICES: tuple[str, ...] = ("cuda",)

@@ -4,7 +4,7 @@ whose data asks for it, each with the sample-weighted Avg column; timings in ms 
 sample counts, Table 6), all metrics x 100, and the files ``summary.json`` / ``summary.csv`` (one row per
 setting) and ``per_sample.csv``.
 
-Everything here is a pure function of the per-benchmark result dicts that ``pointdit.evaluate`` writes to
+Everything here is a pure function of the per-benchmark result dicts that ``pointdit.evaluate.runner`` writes to
 ``benchmarks/<name>.json``: a report can be rebuilt from those files without a model.
 """
 
@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from pointdit.eval_setup import ALL_METRICS, METRIC_KEYS, PAPER_ORDER, EvalConfig, Setting
+from pointdit.evaluate.setup import ALL_METRICS, METRIC_KEYS, PAPER_ORDER, EvalConfig, Setting
 
 
 def summarize(per_sample: list[dict], settings: list[Setting], bf1: bool) -> dict[str, dict[str, Any]]:

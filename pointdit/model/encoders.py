@@ -21,7 +21,7 @@ from torch import nn
 if TYPE_CHECKING:
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
-    from pointdit.configs import ModelConfig
+    from pointdit.model.configs import ModelConfig
 
 # DINOv3ViTConfig kwargs of the released LVD-1689M backbones (facebookresearch/dinov3 hub/backbones.py and the
 # HF conversions); used to build the encoder without weights (parameter counts, meta device, tests).

@@ -116,7 +116,7 @@ def training_loss(
     eps: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L = L_fm + lambda L_rel for a batch of images (B, 3, S, S), normalised targets (B, 3, S, S) and
-    weights (B, S, S) from ``pointdit.normalize``.
+    weights (B, S, S) from ``pointdit.model.normalize``.
 
     ``t`` (B,) and ``eps`` (B, 3, S, S), optional: draws made by the caller (e.g. per sample with
     ``sample_t`` / ``sample_noise``, which honour ``deterministic``); otherwise drawn here from ``generator``.

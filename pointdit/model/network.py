@@ -22,8 +22,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from pointdit.configs import ModelConfig
-from pointdit.encoders import build_encoder, dinov3_hf_config
+from pointdit.model.configs import ModelConfig
+from pointdit.model.encoders import build_encoder, dinov3_hf_config
 
 # ----------------------------------------------------------------------------------------------------------
 # Patches and positions

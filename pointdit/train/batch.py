@@ -1,6 +1,6 @@
 """The trainer's side of the loader's batch contract: move a batch to the device, then widen it there.
 
-``datakit.stream.PointMapStream`` sends ``image`` as uint8 (B,3,S,S) and ``points`` as float16 (B,3,S,S)
+``datakit.load.stream.PointMapStream`` sends ``image`` as uint8 (B,3,S,S) and ``points`` as float16 (B,3,S,S)
 (float32 when a sample of the batch is stored as float32) across the DataLoader's process boundary:
 11 bytes a pixel with the two bool masks instead of 26 for float32 image and points. Widening them is
 one elementwise pass that belongs on the accelerator, not on a loader core, so it happens here, after the

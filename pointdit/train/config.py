@@ -20,7 +20,7 @@ from typing import Any
 import yaml
 
 from datakit import DEFAULT_TRAIN_PRESET, PRESETS, Rule, build_dataclass, check_dataclass, checked
-from pointdit.flow import FlowConfig
+from pointdit.model.flow import FlowConfig
 
 # FlowConfig lives with the flow; its allowed values are stated here, where configs are read.
 FLOW_RULES: dict[type, dict[str, Rule]] = {
@@ -35,12 +35,12 @@ FLOW_RULES: dict[type, dict[str, Rule]] = {
         "noise_scale": Rule(gt=0),
     }
 }
-AUGMENT_PRESETS = PRESETS  # the names are defined once, beside the presets (datakit.augment)
+AUGMENT_PRESETS = PRESETS  # the names are defined once, beside the presets (datakit.load.augment)
 
 
 @dataclass
 class ModelSection:
-    name: str = "tiny"  # B | L | H | tiny (pointdit.configs; checked in TrainConfig.validate)
+    name: str = "tiny"  # B | L | H | tiny (pointdit.model.configs; checked in TrainConfig.validate)
     resolution: int = checked(64, ge=1)
     encoder_weights: str | None = None  # local DINOv3 directory (save_pretrained layout); never downloaded
     overrides: dict[str, Any] = field(default_factory=dict)  # any ModelConfig field
@@ -85,7 +85,7 @@ class RunSection:
     device: str = checked("auto", choices=("auto", "cpu", "cuda"))
     precision: str = checked("bf16", choices=("bf16", "fp32"))  # bf16 autocast on CUDA; CPU always fp32
     compile: bool = False
-    parallel: str = checked("ddp", choices=("ddp", "fsdp"))  # pointdit.distributed: when FSDP is needed
+    parallel: str = checked("ddp", choices=("ddp", "fsdp"))  # pointdit.train.distributed: when FSDP is needed
 
 
 @dataclass
@@ -115,7 +115,7 @@ class TrainConfig:
 
     def model_config(self):
         """The ModelConfig this config trains (``allow_random_encoder`` is the trainer's, not the model's)."""
-        from pointdit.configs import config_names, get_config
+        from pointdit.model.configs import config_names, get_config
 
         m = self.model
         if m.name not in config_names():

@@ -13,7 +13,7 @@ rule says so: H (27 GB of state) on 40 GB or smaller cards, L (0.46B trainable: 
 24 GB cards, or a larger trunk anywhere. With N ranks FSDP holds about ``(24 * trainable + 4 * frozen) / N``
 bytes of state per GPU, plus one block's full weights at a time.
 
-What FSDP changes in the trainer (``pointdit.train``): ``wrap_model`` shards every ``model.blocks[i]``, the
+What FSDP changes in the trainer (``pointdit.train.trainer``): ``wrap_model`` shards every ``model.blocks[i]``, the
 frozen encoder (when there is one) as a unit of its own, then the root (the ``FlowLoss`` around the model,
 which holds the embeddings, the head and a trainable encoder); the parameters become ``DTensor`` shards, so
 the optimizer and both EMAs are built *after* wrapping and hold shards too. A checkpoint is gathered

@@ -16,8 +16,8 @@ from typing import Any
 import torch
 
 from datakit import atomic_write
-from pointdit.distributed import DistInfo, all_reduce_mean, all_reduce_sum_int, full_tensor
-from pointdit.train_config import TrainConfig
+from pointdit.train.config import TrainConfig
+from pointdit.train.distributed import DistInfo, all_reduce_mean, all_reduce_sum_int, full_tensor
 
 
 def truncate_log(path: Path, step: int) -> int:

@@ -2,7 +2,7 @@
 
 torchtitan's pattern: each part has ``state_dict()`` / ``load_state_dict()`` and the train state only composes
 them, so the loop never sees how a part is stored. The parts: the weights (``ModelPart``), the optimizer
-(``OptimizerPart``), both averages (``pointdit.ema.EMA``), the stream position (``datakit.PointMapStream``),
+(``OptimizerPart``), both averages (``pointdit.train.ema.EMA``), the stream position (``datakit.PointMapStream``),
 the RNGs (``RngPart``) and the step.
 
 DDP against FSDP is decided here, once. Under FSDP (``fsdp_root``: the sharded module around the model) the
@@ -24,8 +24,9 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from pointdit import checkpoint as ckpt
-from pointdit.distributed import (
+from pointdit.model.network import PointDiT
+from pointdit.train import checkpoint as ckpt
+from pointdit.train.distributed import (
     DistInfo,
     barrier,
     gather_model_state_dict,
@@ -33,8 +34,7 @@ from pointdit.distributed import (
     load_model_state_dict,
     load_optimizer_state_dict,
 )
-from pointdit.ema import EMA
-from pointdit.model import PointDiT
+from pointdit.train.ema import EMA
 
 if TYPE_CHECKING:
     from datakit import PointMapStream
@@ -100,7 +100,7 @@ class OptimizerPart:
 
 
 class RngPart:
-    """torch / NumPy / Python (and CUDA) global RNG states, as plain data (``pointdit.checkpoint.rng_state``)."""
+    """torch / NumPy / Python (and CUDA) global RNG states, as plain data (``pointdit.train.checkpoint.rng_state``)."""
 
     def state_dict(self) -> dict[str, Any]:
         return ckpt.rng_state()
@@ -180,7 +180,7 @@ class TrainState:
 
         Under FSDP the sampler calls the model outside the root's forward, so the root's own shards (embeddings,
         head) are gathered explicitly around it; the blocks gather themselves. Every rank must call it then."""
-        from pointdit.flow import sample
+        from pointdit.model.flow import sample
 
         root = self.model.fsdp_root
         backup = [p.detach().clone() for p in self.params]

@@ -25,10 +25,14 @@ import torch
 from torch import nn
 
 from datakit import torch_seed
-from pointdit import checkpoint as ckpt
-from pointdit.batch import to_device
-from pointdit.configs import get_config
-from pointdit.distributed import (
+from pointdit.model.configs import get_config
+from pointdit.model.flow import FlowConfig, camera_in_normalized_frame, training_loss
+from pointdit.model.network import PointDiT, build_model, flops_breakdown
+from pointdit.model.normalize import normalize_points
+from pointdit.train import checkpoint as ckpt
+from pointdit.train.batch import to_device
+from pointdit.train.config import TrainConfig
+from pointdit.train.distributed import (
     DistInfo,
     all_reduce_sum_int,
     cleanup,
@@ -36,13 +40,9 @@ from pointdit.distributed import (
     is_fsdp,
     wrap_model,
 )
-from pointdit.ema import EMA
-from pointdit.flow import FlowConfig, camera_in_normalized_frame, training_loss
-from pointdit.model import PointDiT, build_model, flops_breakdown
-from pointdit.normalize import normalize_points
-from pointdit.train_config import TrainConfig
-from pointdit.train_log import TrainMonitor, truncate_log  # noqa: F401 - truncate_log: public here too
-from pointdit.train_state import ModelPart, OptimizerPart, TrainState
+from pointdit.train.ema import EMA
+from pointdit.train.log import TrainMonitor, truncate_log  # noqa: F401 - truncate_log: public here too
+from pointdit.train.state import ModelPart, OptimizerPart, TrainState
 
 # Device types on which run.precision="bf16" turns bf16 autocast on. Not the CPU: without AMX its bf16 matmuls
 # are slower than fp32. Tests add "cpu" to run the CUDA path's mixed precision through this same loop.
@@ -75,7 +75,7 @@ def draw_time_and_noise(
     generator took ~56 ms per 512x512 sample on a loaded dev core: seconds per step) and no pageable
     host->device copy (which makes the host wait for the GPU every step). Each device's draws are
     reproducible on it."""
-    from pointdit.flow import sample_noise, sample_t
+    from pointdit.model.flow import sample_noise, sample_t
 
     gen_device = device if device.type == "cuda" else torch.device("cpu")
     ts, eps = [], []
