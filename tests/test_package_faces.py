@@ -173,3 +173,41 @@ def test_import_datakit_stays_light() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert out.stdout.strip() == "", f"import datakit imported {out.stdout.strip()}"
+
+
+# Which layers each layer may import (docs/architecture.md, "The layers"); "shared" is datakit's top modules
+# other than the face and the commands. Imports run down, never up.
+SHARED = {"datakit.schema", "datakit.geometry", "datakit.fields", "datakit.seeding", "datakit.processes"}
+SHARED |= {"datakit.pictures", "datakit.exports"}
+LAYER_MAY_IMPORT = {
+    "datakit.raw": {"datakit.exports"},
+    "datakit.store": SHARED,
+    "datakit.format": SHARED | {"datakit.store"},
+    "datakit.synth": SHARED | {"datakit.raw"},
+    "datakit.sources": SHARED | {"datakit.raw", "datakit.synth"},
+    "datakit.convert": SHARED | {"datakit.sources", "datakit.format", "datakit.store"},
+    "datakit.load": SHARED | {"datakit.format", "datakit.store"},
+    "pointdit.model": {"datakit"},
+    "pointdit.train": {"datakit", "pointdit.model", "pointdit.visualize"},
+    "pointdit.evaluate": {"datakit", "pointdit.model", "pointdit.train", "pointdit.loading", "pointdit.visualize"},
+}
+
+
+def _layer_of(module: str) -> str:
+    parts = module.split(".")
+    if len(parts) > 1 and (ROOT / parts[0] / parts[1] / "__init__.py").exists():
+        return ".".join(parts[:2])
+    return module
+
+
+def test_layers_import_only_the_layers_below_them() -> None:
+    graph, _ = import_graph()
+    assert set(LAYER_MAY_IMPORT) <= {_layer_of(m) for m in graph}
+    upward = sorted(
+        f"{mod} -> {dep}"
+        for mod, deps in graph.items()
+        if _layer_of(mod) in LAYER_MAY_IMPORT
+        for dep in deps
+        if _layer_of(dep) != _layer_of(mod) and _layer_of(dep) not in LAYER_MAY_IMPORT[_layer_of(mod)]
+    )
+    assert not upward, "imports that run up (or sideways) between layers:\n" + "\n".join(upward)

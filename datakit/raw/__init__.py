@@ -3,7 +3,7 @@
 Owns ``codecs`` (PNG / JPEG / EXR / JSON readers and the fixture writers), ``arrayfiles`` (HDF5, MATLAB,
 npy containers), ``codec_base`` (the error that names the file, missing-file checks) and ``arrayspec`` (each
 converter's expected dtype, shape and plausible range, checked after every decode).
-May import: the standard library and numpy / OpenCV / OpenEXR / h5py only; nothing else of datakit. Used by
+May import: numpy, OpenCV, OpenEXR, h5py; of datakit only ``datakit.exports`` (this face). Used by
 ``datakit.sources`` and ``datakit.synth``.
 """
 
