@@ -1,9 +1,10 @@
 """Raw: reading the datasets' own on-disk encodings into arrays, and the contract each decoded array must meet.
 
-Owns ``codecs`` (PNG / JPEG / EXR / JSON readers and the fixture writers), ``arrayfiles`` (HDF5, MATLAB,
+Owns ``codecs`` (PNG / JPEG / EXR / JSON readers and the fixture writers), ``jpeg`` (JPEG decoding that
+raises on libjpeg warnings), ``arrayfiles`` (HDF5, MATLAB,
 npy containers), ``codec_base`` (the error that names the file, missing-file checks) and ``arrayspec`` (each
 converter's expected dtype, shape and plausible range, checked after every decode).
-May import: numpy, OpenCV, OpenEXR, h5py; of datakit only ``datakit.exports`` (this face). Used by
+May import: numpy, OpenCV, OpenEXR, h5py, simplejpeg; of datakit only ``datakit.exports`` (this face). Used by
 ``datakit.sources`` and ``datakit.synth``.
 """
 

@@ -39,6 +39,7 @@ from datakit.raw.codec_base import CodecError, PathLike, require_file
 from datakit.raw.codec_base import check_writer_array as _as_array
 from datakit.raw.codec_base import ensure_parent as _ensure_parent
 from datakit.raw.codec_base import read_bytes as _read_bytes
+from datakit.raw.jpeg import decode_jpeg_bgr
 
 __all__ = [
     "CodecError",
@@ -87,6 +88,8 @@ def _decode_image(path: PathLike, data: bytes | None = None) -> tuple[np.ndarray
     matches the depth map that was rendered for it."""
     if data is None:
         data = _read_bytes(path)
+    if data.startswith(_JPEG_SIG):  # libjpeg's warnings are errors (datakit.raw.jpeg says why)
+        return decode_jpeg_bgr(path, data), data
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         kind = "PNG" if data.startswith(_PNG_SIG) else "JPEG" if data.startswith(_JPEG_SIG) else "image"
@@ -146,11 +149,16 @@ def write_png_rgb(path: PathLike, rgb: np.ndarray) -> None:
 def read_png_labels_rgb(path: PathLike) -> np.ndarray:
     """Class/instance colour map (e.g. VKITTI2 classSegmentation) as uint8 (H, W, 3) RGB.
 
-    Same as :func:`read_png_rgb` but refuses JPEG: lossy colours would silently map to wrong classes.
+    Same as :func:`read_png_rgb` but refuses JPEG (lossy colours would silently map to wrong classes) and a
+    single-channel file (a class-id or grey map, not colours: replicated to grey RGB, no class colour matches).
     """
     img, data = _decode_image(path)
     if not data.startswith(_PNG_SIG):
         raise CodecError(path, "label colour maps must be lossless PNG; file is not a PNG")
+    if img.ndim == 2 or img.shape[2] == 1:
+        raise CodecError(
+            path, f"label colour map has 1 channel (shape {list(img.shape)}); expected an RGB(A) colour PNG"
+        )
     return _to_rgb3(path, img)
 
 

@@ -30,8 +30,10 @@ change the default: EDEN's own code or documentation saying sky is rendered at i
 frames that the non-finite pixels are exactly the semantic map's sky class (once its ids are known) -- then
 sky, not invalid, is what those pixels are.
 
-Depth contract: EDEN's dtype is undocumented, so any numeric array is accepted, but the metric depth (after
-``depth_scale``) is checked against ``DEPTH_SPEC`` (finite values 0 or 1 mm .. 10^5 m; NaN and +-inf allowed,
+Depth contract: EDEN's depth is float metres (CUT3R reads it as such), so a float array is accepted as stored
+(``STORED_SPEC``) and an integer one only with an explicit ``depth_scale`` other than 1: an integer ``Depth`` is a
+fixed-point encoding (uint16 millimetres, say), and read as metres every value would be 1000x too far while still
+lying in the plausible range. The metric depth (after ``depth_scale``) is checked against ``DEPTH_SPEC`` (finite values 0 or 1 mm .. 10^5 m; NaN and +-inf allowed,
 their meaning is the sky rule above): a wrong ``depth_scale`` or a corrupt file fails the frame with the values
 found instead of converting.
 
@@ -66,6 +68,15 @@ DEPTH_SPEC = ArraySpec(
     posinf_ok=True,
     neginf_ok=True,
     doc="MAT variable Depth, channel 0, metric planar depth (CUT3R)",
+)
+STORED_SPEC = ArraySpec(  # the stored array when depth_scale = 1 (metres as stored): float only
+    "EDEN Depth as stored",
+    kinds="f",
+    ndim=(2, 3),
+    nan_ok=True,
+    posinf_ok=True,
+    neginf_ok=True,
+    doc="float metres; integer depth (e.g. uint16 mm) needs --option depth_scale=<metres per unit>",
 )
 
 
@@ -155,6 +166,8 @@ mode in clear, cloudy, overcast, sunset, twilight; every Depth file is a sample 
     def read_depth(self, path: Path) -> np.ndarray:
         """Depth (H, W) float64 in stored units from a Depth .mat file."""
         arr = np.asarray(read_mat(path, self.options.depth_key))
+        if self.options.depth_scale == 1.0 and np.issubdtype(arr.dtype, np.number):
+            STORED_SPEC.check(path, arr)  # integers as metres: a fixed-point file read 1000x too far
         if arr.ndim == 3:
             c = self.options.depth_channel
             if not 0 <= c < arr.shape[2]:

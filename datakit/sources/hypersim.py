@@ -93,9 +93,16 @@ TONEMAP_GAMMA = 1.0 / 2.2
 TONEMAP_EPS = 1e-4
 DEPTH_SPEC = ArraySpec(  # checked after every decode (datakit.raw.arrayspec); HDF5 data has no checksum
     "Hypersim depth_meters",
-    finite_range=(1e-4, 1e5),
+    finite_range=(1e-4, 1e4),  # indoor scenes: even geometry seen through a window lies within 10 km
     nan_ok=True,
-    doc="float16 ray distance in metres, NaN = no geometry",
+    doc="float16 ray distance in metres of an indoor scene, NaN = no geometry",
+)
+COLOR_SPEC = ArraySpec(  # empty pixels hold a background colour (issue #45), never NaN / inf
+    "Hypersim color",
+    ndim=(3,),
+    channels=(3,),
+    finite_range=(-1.0, 1e6),
+    doc="linear HDR radiance (H, W, 3), non-negative up to rounding; empty pixels hold a background colour",
 )
 
 
@@ -419,15 +426,12 @@ Scene folders may also sit one level down (<src>/<any>/ai_VVV_NNN/), as unzipped
                 f"{depth_path}: depth shape {depth.shape}, camera table says {(cam.height, cam.width)} for {ref.scene}"
             )
         color_path = self.path(ref.file("rgb"))
-        color = read_hdf5(color_path)
+        color = COLOR_SPEC.check(color_path, read_hdf5(color_path))
         if color.shape != (cam.height, cam.width, 3):
             raise ValueError(
                 f"{color_path}: colour shape {color.shape}, expected {(cam.height, cam.width, 3)}"
             )
-        color = np.asarray(color, dtype=np.float64)
-        bad_color = ~np.isfinite(color).all(-1)
-        if bad_color.any():
-            color = np.where(bad_color[..., None], 0.0, color)
+        color = np.asarray(color, dtype=np.float64)  # finite: COLOR_SPEC refuses NaN / inf
 
         has_geometry = np.isfinite(depth) & (depth > 0)
         entity_path = self.path(ref.file("entity"))
@@ -460,7 +464,6 @@ Scene folders may also sit one level down (<src>/<any>/ai_VVV_NNN/), as unzipped
         valid = has_geometry & (points[..., 2] > 0)
         sky = ~has_geometry if opts.no_geometry == "sky" else np.zeros_like(valid)
         counters["tilted_camera_frames"] = int(cam.tilted)
-        counters["nonfinite_color_px"] = int(bad_color.sum())
         meta = self.meta(
             ref,
             frame_id=int(ref.get("frame_id")),

@@ -44,12 +44,22 @@ from typing import Any
 import numpy as np
 
 from datakit.geometry import PixelConvention, intrinsics_matrix, points_from_depth, to_corner_intrinsics
+from datakit.raw.arrayspec import ArraySpec
 from datakit.raw.codecs import exr_channels, read_exr_channel, read_png_rgb
 from datakit.schema import Sample
 from datakit.sources import register
 from datakit.sources.base import FINITE, POSITIVE, POSITIVE_OR_INF, Discovery, Excluded, SampleRef, Source
 
 _DISP_RE = re.compile(r"^d_(\d+)\.exr$")
+DISP_SPEC = ArraySpec(  # checked after every decode (datakit.raw.arrayspec)
+    "IRS disparity",
+    kinds="f",
+    finite_range=(-1e4, 1e4),  # |disparity| beyond 10^4 px (z < 5 mm at f*B = 48) is no rendered scene
+    nan_ok=True,
+    posinf_ok=True,
+    neginf_ok=True,
+    doc="float EXR disparity in pixels of the 960-px left image, <= 0 or non-finite = no depth",
+)
 
 
 @dataclass
@@ -158,7 +168,7 @@ class IRSSource(Source):
         if channel is None:
             names = exr_channels(path)
             channel = names[0] if len(names) == 1 else "G"
-        return read_exr_channel(path, channel)
+        return DISP_SPEC.check(path, read_exr_channel(path, channel))
 
     def load(self, ref: SampleRef) -> Sample:
         opts = self.options

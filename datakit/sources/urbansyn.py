@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from datakit.geometry import DepthKind, PixelConvention, corner_k, intrinsics_matrix, points_from_depth
+from datakit.raw.arrayspec import ArraySpec
 from datakit.raw.codecs import exr_channels, read_exr_channel, read_json, read_png_rgb, read_png_u8
 from datakit.schema import Sample
 from datakit.sources import register
@@ -39,6 +40,14 @@ from datakit.sources._common_ii import check_hw, list_files, natural_key, rel
 from datakit.sources.base import NON_NEGATIVE, POSITIVE, POSITIVE_OR_INF, Discovery, SampleRef, Source
 
 CAMERA_FILE = "camera_metadata.json"
+DEPTH_SPEC = ArraySpec(  # checked on the metric depth of the non-sky pixels (sky comes from ss/, not depth)
+    "UrbanSyn depth (metres, after depth_scale, sky pixels excluded)",
+    kinds="f",
+    finite_range=(1e-3, 1e5),
+    nan_ok=True,
+    posinf_ok=True,
+    doc="float EXR channel Y x 1e5 = metres (CUT3R); a city street's geometry lies within 100 km",
+)
 
 
 @dataclass
@@ -158,6 +167,7 @@ class UrbanSynSource(Source):
 
         depth = value.astype(np.float64) * o.depth_scale
         sky = ss == o.sky_train_id
+        DEPTH_SPEC.check(self.path(ref.file("depth")), np.where(sky, 0.0, depth))
         with np.errstate(invalid="ignore"):
             valid = np.isfinite(depth) & (depth > 0) & ~sky
             if o.max_depth_m is not None:
