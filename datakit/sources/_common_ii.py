@@ -65,9 +65,11 @@ def walk_dirs(
 
 
 def list_files(folder: Path) -> list[str]:
-    """Plain file names in ``folder`` sorted naturally; empty when the folder does not exist."""
+    """Entry names in ``folder`` sorted naturally (files, and directories too: a directory where a sample's file
+    should be is listed, so that sample fails on load naming the path instead of vanishing from discovery; callers
+    match names against the dataset's file patterns); empty when the folder does not exist."""
     try:
-        return sorted((e.name for e in os.scandir(folder) if e.is_file()), key=natural_key)
+        return sorted((e.name for e in os.scandir(folder)), key=natural_key)
     except (FileNotFoundError, NotADirectoryError):
         return []
 

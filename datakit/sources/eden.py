@@ -139,9 +139,11 @@ mode in clear, cloudy, overcast, sunset, twilight; every Depth file is a sample 
         wanted = set(self.options.cameras)
         refs: list[SampleRef] = []
         for dirpath, dirnames, filenames in os.walk(depth_root, followlinks=True):
-            dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+            # a directory named like a depth file is a sample (it fails on load), not a folder to enter
+            frames = filenames + [d for d in dirnames if _DEPTH_RE.match(d)]
+            dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and not _DEPTH_RE.match(d))
             rel = Path(dirpath).relative_to(depth_root).as_posix()
-            for name in sorted(filenames):
+            for name in sorted(frames):
                 m = _DEPTH_RE.match(name)
                 if not m or m.group(2) not in wanted:
                     continue

@@ -144,8 +144,10 @@ class IRSSource(Source):
         refs: list[SampleRef] = []
         excluded: list[Excluded] = []
         for dirpath, dirnames, filenames in os.walk(self.root, followlinks=True):
-            dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-            ids = sorted((m.group(1) for m in map(_DISP_RE.match, filenames) if m), key=lambda s: (int(s), s))
+            # a directory named like a disparity file is a sample (it fails on load), not a folder to enter
+            frames = filenames + [d for d in dirnames if _DISP_RE.match(d)]
+            dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and not _DISP_RE.match(d))
+            ids = sorted((m.group(1) for m in map(_DISP_RE.match, frames) if m), key=lambda s: (int(s), s))
             if not ids:
                 continue
             scene = Path(dirpath).relative_to(self.root).as_posix()
