@@ -112,9 +112,21 @@ class S3Server:
             aws_secret_access_key=self.secret,
         )
 
+    def pause(self) -> None:
+        """Freeze the server (SIGSTOP): the kernel still accepts connections, nothing answers them -- a stalled
+        object store. Use a server of your own for this, never the session's shared one."""
+        assert self.proc is not None, "the server is not running"
+        os.kill(self.proc.pid, signal.SIGSTOP)
+
+    def resume(self) -> None:
+        """Let a paused server go on (SIGCONT); the requests that waited are then answered."""
+        if self.proc is not None:
+            os.kill(self.proc.pid, signal.SIGCONT)
+
     def stop(self) -> None:
         if self.proc is None:
             return
+        self.resume()  # a paused server could not read its lifeline's EOF
         try:
             if self.proc.stdin:
                 self.proc.stdin.close()

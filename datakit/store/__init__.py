@@ -1,9 +1,11 @@
 """Store: where bytes live -- a local directory or an ``s3://`` prefix behind one interface, and one writer per output.
 
 Owns ``core`` (the ``Store`` interface, the local store, ``open_store``, the one atomic write and its
-temporary-name scheme, publishing a shard's files), ``s3`` (the same interface over s3fs), ``keys`` (the
-error type and the rule that no key leaves its root) and ``lock`` (the writer lock on a conversion's output).
-May import: ``datakit.processes`` only, of datakit. Used by every layer above it.
+temporary-name scheme, publishing a shard's files), ``s3`` (the same interface over s3fs), ``s3_retry`` (its
+timeouts and bounded retries, from the environment), ``keys`` (the error type and the rule that no key leaves
+its root) and ``lock`` (the writer lock on a conversion's output).
+May import: ``datakit.processes`` and ``datakit.fields`` (the environment's values), of datakit. Used by every
+layer above it.
 """
 
 from __future__ import annotations
