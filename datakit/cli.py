@@ -51,6 +51,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         points_dtype=args.points_dtype,
         image_codec=args.image_codec,
+        follow_external_symlinks=args.follow_external_symlinks,
     )
     report = convert(cfg)
     print(report.summary())
@@ -199,6 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument(
         "--image-codec", default="lossless", help="lossless (default) or jpeg:Q, an opt-in lossy image"
+    )
+    c.add_argument(
+        "--follow-external-symlinks",
+        action="store_true",
+        help="read sample files through symbolic links that point outside --src (refused by default)",
     )
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=_cmd_convert)

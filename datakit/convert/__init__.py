@@ -1,7 +1,8 @@
 """Convert: the engine that turns a source dataset into shards and a manifest, in-process or as Ray tasks.
 
 Owns ``engine`` (discover -> plan shards -> one task per shard -> manifest, failures, resume),
-``ray_local`` (the loopback-only local Ray session and its watchdog) and ``publish`` (where the output goes:
+``ray_local`` (the loopback-only local Ray session and its watchdog), ``src_links`` (links out of
+``--src`` refused unless asked for) and ``publish`` (where the output goes:
 a directory or an object-store prefix).
 May import: ``datakit.sources``, ``datakit.format``, ``datakit.store`` and the shared top modules. Used by the
 command line only.

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from datakit.convert.publish import loc, out_location, write_shard_at
+from datakit.convert.src_links import check_links
 from datakit.fields import Rule, check_value
 from datakit.format import manifest as mf
 from datakit.format.shard_codecs import ImageCodecSpec
@@ -54,6 +55,7 @@ class ConvertConfig:
     progress: bool = True
     points_dtype: str | None = None  # float16 | float32; None = the converter's default (benchmarks: float32)
     image_codec: str = "lossless"  # or "jpeg:Q" (opt-in lossy); recorded in the manifest metadata
+    follow_external_symlinks: bool = False  # read through links out of --src (convert.src_links)
 
 
 @dataclass
@@ -311,6 +313,8 @@ def _convert_locked(cfg: ConvertConfig, source: Source, out: Path, t0: float) ->
     refs = list(discovery.refs)
     if cfg.limit is not None:
         refs = refs[: cfg.limit]
+    if not cfg.follow_external_symlinks:
+        check_links(source.root, refs)  # before anything is read (one line naming the link and its target)
     ids = [r.id for r in refs]
     if len(set(ids)) != len(ids):
         dup = [i for i, c in Counter(ids).items() if c > 1][:5]
