@@ -42,6 +42,7 @@ if TYPE_CHECKING:
     from datakit.processes import start_time as process_start_time
     from datakit.schema import Sample
     from datakit.seeding import seed_sequence, seeded_rng, torch_seed
+    from datakit.store.cache import parse_byte_size
     from datakit.store.core import Store, atomic_write, open_store, parse_temp_name, publish_shard, temp_path
 
 # public name -> (module, attribute). ``augment_sample`` is ``datakit.load.augment.augment`` under a name of its own:
@@ -74,6 +75,7 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "pid_alive": ("datakit.processes", "pid_alive"),
     "process_start_time": ("datakit.processes", "start_time"),
     "publish_shard": ("datakit.store.core", "publish_shard"),
+    "parse_byte_size": ("datakit.store.cache", "parse_byte_size"),
     # the one atomic write and its temporary-name scheme (.tmp-<pid>-<uuid>-<name>)
     "atomic_write": ("datakit.store.core", "atomic_write"),
     "temp_path": ("datakit.store.core", "temp_path"),
@@ -132,6 +134,7 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "load_spec",
     "manifest_metadata",
     "open_store",
+    "parse_byte_size",
     "parse_temp_name",
     "pid_alive",
     "process_start_time",

@@ -49,6 +49,9 @@ Reading. Shards are opened lazily inside each worker process (re-opened after a 
 ranged read, a checksum and one decode per array). A checksum mismatch or non-finite points raise there,
 so such a sample is skipped like any other unreadable one. With ``prefetch`` > 0 a worker reads its next
 batches' rows ahead in a small thread pool (``datakit.load.prefetch``), which changes nothing in what is read.
+With ``cache_dir`` shards on an object store are kept in a node-local cache shared by every worker and rank
+(``datakit.store.cache``, at most ``cache_limit`` bytes, least recently used evicted; a damaged entry is
+refetched: ``datakit.load.cached_shards``), which changes nothing in what is read either.
 """
 
 from __future__ import annotations
@@ -64,9 +67,11 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from datakit.format.shards import MASK_SKY, MASK_VALID, DirectArray, ShardCache  # noqa: F401 - re-exported
 from datakit.load.augment import DEFAULT_TRAIN_PRESET, AugmentConfig
 from datakit.load.batching import Skips, assemble_batch, check_stored, read_or_substitute
+from datakit.load.cached_shards import CachedShardCache
 from datakit.load.prefetch import ReadAhead
 from datakit.load.row_index import RowIndex, load_rows
 from datakit.load.sequence import DRAW_BLOCK, SEQUENCE_VERSION, Sequence
+from datakit.store.cache import NodeCache, parse_byte_size
 
 
 class PointMapStream(IterableDataset):
@@ -82,6 +87,8 @@ class PointMapStream(IterableDataset):
     ``rows``: evaluation only, the manifest rows to read, in this order (default: every row).
     ``steps``: stop after this many per-rank batches (None: endless when training).
     ``epoch_size``: samples per epoch, overriding the mixture spec's (default: the total number of rows).
+    ``cache_dir`` / ``cache_limit``: a node-local cache of shards read from an object store (a directory
+    every process of the node may share; a byte count or ``"50GB"``, None: unbounded).
     """
 
     # Inside DataLoader workers, batches are allocated in shared memory (only a handle crosses the process
@@ -105,6 +112,8 @@ class PointMapStream(IterableDataset):
         shard_cache: int | None = None,
         prefetch: int | None = None,
         rows: list[int] | np.ndarray | None = None,
+        cache_dir: str | Path | None = None,
+        cache_limit: int | str | None = None,
     ) -> None:
         super().__init__()
         if resolution <= 0 or batch_size <= 0:
@@ -133,6 +142,13 @@ class PointMapStream(IterableDataset):
         self.shard_cache = int(shard_cache) if shard_cache is not None else (4096 if remote else 64)
         # batches read ahead per worker (datakit.load.prefetch); default: 2 from an object store, 0 from local disk
         self.prefetch = int(prefetch) if prefetch is not None else (2 if remote else 0)
+        if cache_limit is not None and cache_dir is None:
+            raise ValueError(f"cache_limit={cache_limit!r}: expected None unless cache_dir is set")
+        self.cache_dir = None if cache_dir is None else str(cache_dir)
+        self.cache_limit = parse_byte_size(cache_limit)
+        self._node = (
+            None if cache_dir is None else NodeCache(cache_dir, self.cache_limit)
+        )  # made here: fails early
         self.eval_rows = None if rows is None else np.asarray(rows, np.int64).reshape(-1)
         if self.eval_rows is not None:
             bad = self.eval_rows[(self.eval_rows < 0) | (self.eval_rows >= len(self.rows))]
@@ -264,7 +280,11 @@ class PointMapStream(IterableDataset):
                 # cleared in place: a read under way counts into this process's record
                 self._pid = os.getpid()
                 self._skips.clear()
-            self._cache = ShardCache(self.shard_cache)
+            self._cache = (
+                ShardCache(self.shard_cache)
+                if self._node is None
+                else CachedShardCache(self._node, self.shard_cache)
+            )
         return self._cache
 
     def sequence(self) -> Sequence:

@@ -3,7 +3,8 @@
 Owns ``core`` (the ``Store`` interface, the local store, ``open_store``, the one atomic write and its
 temporary-name scheme, publishing a shard's files), ``s3`` (the same interface over s3fs), ``s3_retry`` (its
 timeouts and bounded retries, from the environment), ``keys`` (the error type and the rule that no key leaves
-its root) and ``lock`` (the writer lock on a conversion's output).
+its root), ``lock`` (the writer lock on a conversion's output) and ``cache`` (a node-local cache of remote
+objects that every process of a node shares).
 May import: ``datakit.processes`` and ``datakit.fields`` (the environment's values), of datakit. Used by every
 layer above it.
 """
@@ -26,6 +27,9 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "parse_temp_name": ("datakit.store.core", "parse_temp_name"),
     "publish_shard": ("datakit.store.core", "publish_shard"),
     "writer_lock": ("datakit.store.lock", "writer_lock"),
+    "NodeCache": ("datakit.store.cache", "NodeCache"),
+    "CachedStore": ("datakit.store.cache", "CachedStore"),
+    "parse_byte_size": ("datakit.store.cache", "parse_byte_size"),
     "break_lock": ("datakit.store.lock", "break_lock"),
 }
 
