@@ -17,6 +17,7 @@ import errno
 import hashlib
 import json
 import os
+import re
 import shutil
 import sys
 import time
@@ -177,6 +178,34 @@ def convert_shard(source: Source, plan: ShardPlan, out: str | Path) -> dict:
     return part
 
 
+# A shard task whose worker process dies (killed, out of memory, a crashed native library) is run again this
+# many times by Ray before the conversion stops with one line; published shards are kept for the rerun.
+RAY_TASK_RETRIES = 3
+
+
+class WorkerLost(RuntimeError):
+    """A shard's Ray worker died on every try: the conversion stops with one line saying why."""
+
+
+def worker_lost_message(exc: BaseException, plan: ShardPlan | None, out) -> str:
+    """One line from Ray's error: which shard, how the worker ended (Ray's own words), and what to do."""
+    text = " ".join(str(exc).split())
+    kind = type(exc).__name__
+    if kind == "OutOfMemoryError":
+        why = "killed by Ray's memory monitor (the node ran short of memory; fewer --workers use less)"
+    else:
+        detail = re.search(r"Worker exit detail: (.*?)(?: The worker may have| Worker exit type|$)", text)
+        exit_type = re.search(r"Worker exit type: (\w+)", text)
+        why = (detail.group(1).strip().rstrip(".") if detail else text[:200]) + (
+            f" ({exit_type.group(1)})" if exit_type else ""
+        )
+    shard = plan.name if plan is not None else "a shard"
+    return (
+        f"the Ray worker converting {shard} was lost {RAY_TASK_RETRIES + 1} times: {kind}: {why}; "
+        f"shards already published under {out} are kept: rerun the same command to resume"
+    )
+
+
 class DiskFull(RuntimeError):
     """The output's device is full: the conversion stops (a rerun resumes once there is space)."""
 
@@ -214,10 +243,10 @@ def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfi
     started_here = not ray.is_initialized()
     if started_here:
         if cfg.address:  # a cluster is used exactly as its operator configured it
-            init_cluster(cfg.address)
+            init_cluster(cfg.address, timeout=cfg.connect_timeout)
         else:  # a private session: loopback only, reaped with this driver (datakit.convert.ray_local)
             init_local(num_cpus=cfg.workers or os.cpu_count())
-    remote = ray.remote(num_cpus=1, max_retries=1)(convert_shard)
+    remote = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(convert_shard)
     source_ref = ray.put(source)
     # At most `workers` shards in flight (all cores of the cluster when None): --workers also caps a
     # conversion that joins a shared cluster, and tests can compare 1 and 2 workers in one Ray session.
@@ -230,6 +259,7 @@ def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfi
     # the final shard, is then as short as it can be. The manifest is written in plan order regardless.
     queue = sorted(todo, key=lambda plan: -len(plan.refs))
     pending: dict = {}
+    plan_of: dict = {}  # finished task -> its plan, to name the shard when its worker was lost
     try:
         while queue or pending:
             while queue and len(pending) < limit:
@@ -237,13 +267,15 @@ def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfi
                 pending[remote.remote(source_ref, plan, str(out))] = plan
             done, _ = ray.wait(list(pending), num_returns=1)
             for obj in done:
-                pending.pop(obj)
+                plan_of[obj] = pending.pop(obj)
                 try:
                     part = ray.get(obj)
                 except ray.exceptions.RayTaskError as exc:
                     if isinstance(exc.cause, DiskFull):  # one line, not the remote traceback
                         raise DiskFull(str(exc.cause)) from None
                     raise
+                except ray.exceptions.RayError as exc:  # the worker itself was lost, RAY_TASK_RETRIES times
+                    raise WorkerLost(worker_lost_message(exc, plan_of.get(obj), out)) from None
                 on_done(part)
     except BaseException:
         for obj in pending:
