@@ -1,8 +1,9 @@
 """Format: what is stored -- zarr v3 shards, their format-2 codecs, and the parquet manifests that index them.
 
 Owns ``shards`` (the writer and THE reader of shards), ``shard_direct`` (the reader's direct array path),
-``shard_codecs`` (the point-map and image chunk codecs), ``array_passes`` (their exact fast array passes)
-and ``manifest`` (manifest, failure and exclusion tables, provenance, schema and metadata).
+``shard_codecs`` (the point-map and image chunk codecs), ``array_passes`` (their exact fast array passes),
+``kernels`` (the passes' compiled loops) and ``manifest`` (manifest, failure and exclusion tables,
+provenance, schema and metadata).
 May import: ``datakit.schema`` and ``datakit.store``. Used by ``datakit.convert``, ``datakit.load`` and the
 inspect / verify commands.
 """

@@ -1,11 +1,12 @@
 """Exact, fast array passes for the shard decoders (``datakit.format.shard_codecs``, ``datakit.format.shard_direct``).
 
 Each one replaces a plain numpy pass that profiling found slow, and each is bit-identical to that pass (the
-tests compare them: tests/test_shard_decode.py): running sums along rows in blocks side by side instead of
-one latency-bound chain per row, float16 <-> float32 casts and the (3, H, W) -> (H, W, 3) interleave in cv2
-(SIMD; numpy's float16 casts are scalar), zstd decoded straight into the caller's array, and a two-pass
-finite check on float16 bits. Where cv2 cannot do a pass exactly (an OpenCV without float16 arithmetic,
-which arrived in OpenCV 5), the numpy pass is used: ``_cv2_float16()`` checks once per process.
+tests compare them: tests/test_shard_decode.py): running sums along rows as compiled loops with four rows
+side by side (``datakit.format.kernels``) instead of one latency-bound chain per row, float16 <-> float32
+casts and the (3, H, W) -> (H, W, 3) interleave in cv2 (SIMD; numpy's float16 casts are scalar), zstd
+decoded straight into the caller's array, and a one-pass finite check on float16 bits. Where cv2 cannot do
+a cast exactly (an OpenCV without float16 arithmetic, which arrived in OpenCV 5), numpy's cast is used:
+``_cv2_float16()`` checks once per process.
 """
 
 from __future__ import annotations
@@ -50,28 +51,16 @@ def row_cumsum(a: np.ndarray) -> np.ndarray:
     """Wrapping running sums along axis 1 of an unsigned (H, W) or (H, W, C) array: the result
     is bit-identical to ``np.cumsum(a, axis=1, dtype=a.dtype)`` (``a`` may be overwritten).
 
-    Why not ``np.cumsum``: a running sum along a row is one dependency chain per row and channel (~2 ns per
-    element, latency-bound). Here each row is cut into ``b`` blocks, the h * b blocks are summed side by side
-    (a transposed copy, one vectorised add per block column), and every block then gets the totals of the
-    blocks before it. Sums modulo 2^bits are associative, so the order does not change a bit.
+    Why not ``np.cumsum``: a running sum along a row is one dependency chain per row and channel through
+    memory (~1.5 ns per element). The compiled loop (``datakit.format.kernels``) keeps each chain's sum in a
+    register and walks four rows side by side: 5x on a 512 x 512 plane, 3x on an (H, W, 3) image. Other
+    layouts (C != 3, not C-contiguous) take numpy's.
     """
-    h, w = a.shape[:2]
-    c = int(np.prod(a.shape[2:], dtype=np.int64))
-    b = next((k for k in (16, 8, 4) if w % k == 0 and w // k >= 16), 0)
-    if b == 0 or h * b < 64 or c > 1 or not a.flags.c_contiguous:  # (H, W, C): numpy's is as fast
-        return np.cumsum(a, axis=1, dtype=a.dtype, out=a)
-    import cv2
+    if a.flags.c_contiguous and a.dtype.kind == "u" and (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)):
+        from datakit.format.kernels import rows_cumsum
 
-    n = w // b
-    signed = a.dtype.str.replace("u", "i")  # cv2 moves signed words (OpenCV 4 has no uint32): same bits
-    t = cv2.transpose(a.reshape(h * b, n).view(signed)).view(a.dtype)  # (n, h*b): column j of every block
-    for j in range(1, n):
-        np.add(t[j], t[j - 1], out=t[j])
-    tot = t[-1].reshape(h, b)  # each block's total
-    carry = np.zeros((h, b), a.dtype)
-    np.cumsum(tot[:, :-1], axis=1, dtype=a.dtype, out=carry[:, 1:])  # totals of the blocks before each block
-    t += carry.reshape(t.shape[1:])
-    return cv2.transpose(t.view(signed)).view(a.dtype).reshape(a.shape)
+        return rows_cumsum(a)
+    return np.cumsum(a, axis=1, dtype=a.dtype, out=a)
 
 
 def f16_to_f32(a: np.ndarray) -> np.ndarray:
@@ -98,7 +87,8 @@ def f32_to_f16(a: np.ndarray) -> np.ndarray:
 
 def interleave3(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
     """Three unsigned (H, W) planes -> (H, W, 3) interleaved (cv2.merge: a pure copy of the bits, ~4x
-    numpy's stack); 32-bit words travel as int32, which cv2 moves untouched."""
+    numpy's stack and ~6x a compiled loop's strided stores); 32-bit words travel as int32, which cv2 moves
+    untouched."""
     import cv2
 
     if x.itemsize == 2:
@@ -108,11 +98,18 @@ def interleave3(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 def all_finite(points: np.ndarray) -> bool:
     """True if no coordinate is inf or NaN: the reader's guard against a damaged chunk. For float16, on the
-    bits (exponent all ones = inf or NaN): ``max(bits & 0x7fff) < 0x7c00`` is two SIMD passes, ~1.8x the
-    ``(bits & 0x7c00) != 0x7c00`` test and ~7x ``np.isfinite`` on float16; float32 uses ``np.isfinite``."""
+    bits (exponent all ones = inf or NaN): ``max(bits & 0x7fff) < 0x7c00``, one compiled pass over a
+    contiguous array (numpy's two passes otherwise, ~7x ``np.isfinite`` on float16); float32 uses
+    ``np.isfinite``."""
     if points.dtype == np.float16:
         bits = points.view(np.uint16)
-        return bits.size == 0 or int(np.bitwise_and(bits, 0x7FFF).max()) < 0x7C00
+        if bits.size == 0:
+            return True
+        if bits.flags.c_contiguous:
+            from datakit.format.kernels import max_magnitude_bits
+
+            return max_magnitude_bits(bits) < 0x7C00
+        return int(np.bitwise_and(bits, 0x7FFF).max()) < 0x7C00
     return bool(np.isfinite(points).all())
 
 

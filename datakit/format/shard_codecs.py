@@ -150,10 +150,13 @@ def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dty
     """Inverse of ``encode_points``: bytes -> array of ``shape`` (..., H, W, 3) and ``dtype``.
 
     Decodes straight into the stored dtype (float16 stays float16) in a few passes over preallocated
-    planes: the three Blosc streams into one (3, H, W) unsigned buffer, zig-zag undone in place plane by
-    plane, z's left delta summed in place, the two predictions added in place, then one interleave.
-    ``decode_points_reference`` is the plain version it is tested against.
+    planes: the three Blosc streams into one (3, H, W) unsigned buffer; z's zig-zag and left delta undone
+    in one compiled pass; the two predictions (the encoder's float32 products, cast by cv2); then one
+    compiled pass per plane that undoes x's and y's zig-zag and adds their predictions
+    (``datakit.format.kernels``), and one interleave (cv2). ``decode_points_reference`` is the plain version it is tested against.
     """
+    from datakit.format.kernels import unzigzag_add, unzigzag_rows_cumsum
+
     dtype = np.dtype(dtype)
     buf = memoryview(buf)
     h, w, itemsize, pos = _pm_header(buf, shape, dtype)
@@ -162,17 +165,15 @@ def decode_points(buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dty
     pos += 4 * (w + h)
     ut = _UINT[itemsize]
     planes = np.empty((3, h, w), ut)
-    pos = _decode_streams(buf, pos, planes, h, w, itemsize, unzigzag=True)
-    zb = row_cumsum(planes[2])  # z: the bits were left-delta coded
+    pos = _decode_streams(buf, pos, planes, h, w, itemsize)
+    zb = unzigzag_rows_cumsum(planes[2])  # z: the bits were left-delta coded
     fdt = np.dtype(_FLOAT[itemsize])
     z = zb.view(fdt)
     z32 = f16_to_f32(z) if itemsize == 2 else z
-    pred = np.empty((h, w), np.float32)
     with np.errstate(over="ignore", invalid="ignore"):
         for i, ratio in ((0, rx[None, :]), (1, ry[:, None])):
-            np.multiply(z32, ratio, out=pred)  # the encoder's float32 product, bit for bit
-            p = f32_to_f16(pred) if itemsize == 2 else pred
-            planes[i] += p.view(ut)
+            pred = np.multiply(z32, ratio, dtype=np.float32)  # the encoder's float32 product, bit for bit
+            unzigzag_add(planes[i], (f32_to_f16(pred) if itemsize == 2 else pred).view(ut))
     out = interleave3(planes[0], planes[1], zb)
     return out.view(fdt).reshape(shape) if fdt == dtype else out.view(fdt).astype(dtype).reshape(shape)
 
@@ -193,11 +194,8 @@ def _pm_header(buf: memoryview, shape: tuple[int, ...], dtype: np.dtype) -> tupl
     return h, w, itemsize, _PM_HEADER.size
 
 
-def _decode_streams(
-    buf: memoryview, pos: int, planes: np.ndarray, h: int, w: int, itemsize: int, unzigzag: bool = False
-) -> int:
-    """The three Blosc residual streams (x, y, z) into ``planes[0..2]``, zig-zag undone if ``unzigzag``
-    (plane by plane, while it is in cache: 1.6x faster at 512 than on all three); returns the offset after."""
+def _decode_streams(buf: memoryview, pos: int, planes: np.ndarray, h: int, w: int, itemsize: int) -> int:
+    """The three Blosc residual streams (x, y, z) into ``planes[0..2]``; returns the offset after."""
     blosc = _blosc(0, False)  # decoding needs no parameters; this also pins one thread
     for i in range(3):
         if pos + 4 > len(buf):
@@ -211,8 +209,6 @@ def _decode_streams(
                 f"{POINTMAP_CODEC}: a plane holds {nbytes} bytes, expected {h * w * itemsize}"
             )
         blosc.decode(buf[pos : pos + n], out=planes[i])
-        if unzigzag:
-            _unzigzag(planes[i])
         pos += n
     return pos
 
