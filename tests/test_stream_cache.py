@@ -257,7 +257,7 @@ def test_shard_damaged_on_the_store_is_skipped_after_one_refetch(remote, s3_env,
     publish_shard(open_store(url), damaged, "")
     plain = PointMapStream(url, **EVAL)
     expected = _batches(plain)
-    stream = PointMapStream(url, cache_dir=tmp_path / "c", **EVAL)
+    stream = PointMapStream(url, cache_dir=tmp_path / "c", prefetch=0, **EVAL)  # one read at a time
     _assert_same(expected, _batches(stream))
     assert stream.skipped == plain.skipped == 5  # the five samples of the damaged shard, dropped
     node = _node(stream)
