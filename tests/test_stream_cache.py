@@ -263,3 +263,26 @@ def test_shard_damaged_on_the_store_is_skipped_after_one_refetch(remote, s3_env,
     node = _node(stream)
     shard_files = sum(1 for p in (damaged / "shards" / "shard_00001.zarr").rglob("*") if p.is_file())
     assert 0 < node.stats.refetched <= shard_files  # that shard's entries dropped once, not once per sample
+
+
+def test_train_config_passes_the_cache_to_the_stream(remote, tmp_path: Path) -> None:
+    from pointdit.train.config import load_config
+    from pointdit.train.distributed import DistInfo
+    from pointdit.train.trainer import build_stream
+
+    base = [f"data.source={remote['local']}", "model.resolution=16", "data.global_batch=4"]
+    cfg = load_config(overrides=[*base, f"data.cache_dir={tmp_path / 'c'}", "data.cache_limit=50GB"])
+    stream = build_stream(cfg, DistInfo())
+    assert stream.cache_dir == str(tmp_path / "c") and stream.cache_limit == 50 * 10**9
+    assert (
+        load_config(overrides=[*base, "data.cache_dir=c", "data.cache_limit=123456"]).data.cache_limit
+        == "123456"
+    )
+    with pytest.raises(
+        ValueError, match=r"^data\.cache_limit='banana': expected a byte count >= 1 or a size"
+    ):
+        load_config(overrides=[*base, "data.cache_dir=c", "data.cache_limit=banana"])
+    with pytest.raises(
+        ValueError, match=r"^data\.cache_limit='1GB': expected null unless data\.cache_dir is set"
+    ):
+        load_config(overrides=[*base, "data.cache_limit=1GB"])

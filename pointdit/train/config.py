@@ -19,7 +19,15 @@ from typing import Any
 
 import yaml
 
-from datakit import DEFAULT_TRAIN_PRESET, PRESETS, Rule, build_dataclass, check_dataclass, checked
+from datakit import (
+    DEFAULT_TRAIN_PRESET,
+    PRESETS,
+    Rule,
+    build_dataclass,
+    check_dataclass,
+    checked,
+    parse_byte_size,
+)
 from pointdit.model.flow import FlowConfig
 
 # FlowConfig lives with the flow; its allowed values are stated here, where configs are read.
@@ -53,6 +61,8 @@ class DataSection:
     num_workers: int = checked(0, ge=0)
     augment: str = checked(DEFAULT_TRAIN_PRESET, choices=AUGMENT_PRESETS)
     epoch_size: int | None = checked(None, ge=1)  # samples per epoch; None = samples in the source
+    cache_dir: str | None = None  # node-local cache of shards read from an object store (datakit.store.cache)
+    cache_limit: str | None = None  # its size: bytes or "50GB" / "512MiB" (None: unbounded); rule in validate
 
 
 @dataclass
@@ -110,6 +120,11 @@ class TrainConfig:
         """Every field against its type and rule, then the model the config describes (a preset name, the
         overrides, a resolution its patch size divides): all before anything is built or written."""
         check_dataclass(self, "", FLOW_RULES)
+        parse_byte_size(self.data.cache_limit, "data.cache_limit")  # a byte count or a size with a unit
+        if self.data.cache_limit is not None and self.data.cache_dir is None:
+            raise ValueError(
+                f"data.cache_limit={self.data.cache_limit!r}: expected null unless data.cache_dir is set"
+            )
         self.model_config()
         return self
 

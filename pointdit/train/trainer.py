@@ -121,6 +121,8 @@ def build_stream(cfg: TrainConfig, info: DistInfo, train: bool = True):
         augment=AugmentConfig.preset(cfg.data.augment),
         batch_size=cfg.data.global_batch // info.world_size,
         epoch_size=cfg.data.epoch_size,
+        cache_dir=cfg.data.cache_dir,
+        cache_limit=cfg.data.cache_limit,
     )
 
 
