@@ -9,6 +9,7 @@ travels to the workers by value (Ray's cloudpickle), so the workers need not imp
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import sys
@@ -26,29 +27,50 @@ VICTIM = 5  # the sample whose load kills its worker (the second shard of 4: sha
 
 
 class _KillingSource(ProceduralSource):
-    """Procedural, but loading sample VICTIM kills the worker: once (``kills=1``) or every time (``kills=-1``),
-    counted in files under ``marks`` (so the count survives the killed process)."""
+    """Procedural, but sample VICTIM kills its worker once (``kills=1``) or every time (``kills=-1``), counted
+    in files under ``marks`` (so the count survives the killed process). ``where="load"`` kills while loading;
+    ``where="upload"`` kills half-way through the shard's upload to the object store (the worker's own
+    ``publish_shard`` is replaced, in that worker only, by one that uploads half the objects and dies)."""
 
     marks = ""
     kills = 1
+    where = "load"
+    env: dict = {}  # the object store's AWS_* for the worker (every Ray node needs them: README)
 
     def load(self, ref):
+        os.environ.update(self.env)
         if ref.id == self._victim_id:
             marks = Path(self.marks)
             done = len(list(marks.iterdir()))
             if self.kills < 0 or done < self.kills:
                 (marks / f"kill-{done}-{os.getpid()}").touch()
-                os.kill(os.getpid(), signal.SIGKILL)
+                if self.where == "load":
+                    os.kill(os.getpid(), signal.SIGKILL)
+                _die_half_way_through_the_upload(marks)
         return super().load(ref)
 
 
-def _source_class(marks: Path, kills: int, victim_id: str) -> type:
+def _die_half_way_through_the_upload(marks: Path) -> None:
+    from datakit.convert import publish
+
+    def half_then_die(store, local_dir, key_prefix, threads=8):
+        files = sorted(p for p in Path(local_dir).rglob("*") if p.is_file())
+        for f in files[: len(files) // 2]:
+            store.write_bytes(f"{key_prefix}/{f.relative_to(local_dir).as_posix()}", f.read_bytes())
+        (marks.parent / f"{marks.name}-half-uploaded").touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    publish.publish_shard = half_then_die
+
+
+def _source_class(
+    marks: Path, kills: int, victim_id: str, where: str = "load", env: dict | None = None
+) -> type:
     import ray.cloudpickle
 
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    return type(
-        "_KillingSource", (_KillingSource,), {"marks": str(marks), "kills": kills, "_victim_id": victim_id}
-    )
+    attrs = {"marks": str(marks), "kills": kills, "_victim_id": victim_id, "where": where, "env": env or {}}
+    return type("_KillingSource", (_KillingSource,), attrs)
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +111,33 @@ def test_a_worker_killed_mid_shard_is_retried_to_the_same_output(
     assert len(list(marks.iterdir())) == 1, "the victim's worker was not killed"
     assert _manifest_without_time(tmp_path / "killed") == _manifest_without_time(tmp_path / "clean")
     assert _shard_bytes(tmp_path / "killed") == _shard_bytes(tmp_path / "clean")
+
+
+def test_a_worker_killed_mid_upload_to_s3_is_retried_to_the_same_objects(
+    ray_session, raw: Path, tmp_path: Path, s3_env, monkeypatch
+) -> None:
+    """Ray with 2 workers to s3://: the victim's worker uploads half its shard's objects and dies; the retry
+    re-uploads the shard, and the objects equal those of a conversion nobody killed."""
+    from datakit.store.core import open_store
+
+    env = {k: v for k, v in os.environ.items() if k.startswith("AWS_")}
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    clean, killed = f"s3://{s3_env.bucket}/kill/clean", f"s3://{s3_env.bucket}/kill/killed"
+    monkeypatch.setattr(engine, "get_source", lambda name: _source_class(marks, 0, "", env=env))
+    _convert(raw, clean)
+    monkeypatch.setattr(
+        engine, "get_source", lambda name: _source_class(marks, 1, _victim_id(raw), where="upload", env=env)
+    )
+    _convert(raw, killed)
+    assert len(list(marks.iterdir())) == 1, "the victim's worker was not killed"
+    assert (tmp_path / "marks-half-uploaded").exists(), "the worker was not killed mid-upload"
+    a, b = open_store(clean), open_store(killed)
+    keys = sorted(a.list("shards/"))
+    assert keys == sorted(b.list("shards/")) and len(keys) > 6
+    assert all(a.read_bytes(k) == b.read_bytes(k) for k in keys)
+    manifests = [pq.read_table(io.BytesIO(s.read_bytes("manifest.parquet"))) for s in (a, b)]
+    assert manifests[0].equals(manifests[1]) and manifests[0].num_rows == 12
 
 
 def test_a_worker_lost_on_every_try_is_one_line_and_the_rerun_completes(
