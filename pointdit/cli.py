@@ -99,6 +99,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export_checkpoint(args: argparse.Namespace) -> int:
+    from pointdit.train.export import export_checkpoint, locate
+
+    where = locate(args.src).where
+    out = export_checkpoint(args.src, args.out)
+    print(f"export-checkpoint: {where} -> {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pointdit", description="Train, evaluate and run PointDiT.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -170,6 +179,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--precision", default="bf16", choices=["bf16", "fp32"])
     b.add_argument("--compile", action="store_true")
     b.set_defaults(func=_cmd_bench)
+    x = sub.add_parser(
+        "export-checkpoint", help="consolidate a checkpoint (a DCP step dir or a run) into one .pt file"
+    )
+    x.add_argument("src", metavar="RUN_OR_STEP_DIR", help="a run, checkpoint or step dir (local or s3://)")
+    x.add_argument("out", metavar="OUT.pt", help="the single-file checkpoint to write")
+    x.set_defaults(func=_cmd_export_checkpoint)
     return p
 
 

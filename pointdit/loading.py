@@ -9,7 +9,6 @@ decoded as if it predicted x.
 from __future__ import annotations
 
 import dataclasses
-import os
 import warnings
 from pathlib import Path
 from typing import Any
@@ -19,7 +18,8 @@ import torch
 from pointdit.model.configs import ModelConfig
 from pointdit.model.flow import FlowConfig
 from pointdit.model.network import PointDiT, build_model
-from pointdit.train.checkpoint import latest_checkpoint, load_checkpoint
+from pointdit.train.export import checkpoint_identity as export_identity
+from pointdit.train.export import locate, read_checkpoint
 
 
 def resolve_device(device: str = "auto") -> torch.device:
@@ -30,24 +30,15 @@ def resolve_device(device: str = "auto") -> torch.device:
     return torch.device(device)
 
 
-def resolve_checkpoint_path(path: str | Path) -> Path:
-    """The file a checkpoint argument names: the file itself, or a run dir's newest checkpoint."""
-    p = Path(path)
-    if p.is_dir():
-        found = latest_checkpoint(p)
-        if found is None:
-            raise FileNotFoundError(f"no checkpoint under {p}/checkpoints")
-        return found
-    if not p.exists():
-        raise FileNotFoundError(f"no checkpoint at {p}")
-    return p
+def resolve_checkpoint_path(path: str | Path) -> str:
+    """Where a checkpoint argument points: a ``.pt`` file, or a DCP step directory (a run dir: its newest
+    checkpoint of either format, ``pointdit.train.export.locate``)."""
+    return locate(path).where
 
 
 def checkpoint_identity(path: str | Path) -> dict[str, Any]:
     """What changes whenever the weights behind ``path`` change (resolved file, size, mtime): for caches."""
-    p = resolve_checkpoint_path(path)
-    st = os.stat(p)
-    return {"file": str(p.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    return export_identity(path)
 
 
 def flow_config_from_state(state: dict[str, Any]) -> FlowConfig:
@@ -64,14 +55,15 @@ def load_model_from_checkpoint(
     use_ema: bool = True,
     encoder_weights: str | None = None,
 ) -> tuple[PointDiT, dict[str, Any]]:
-    """The checkpoint's model at ``resolution`` (default: the one it was trained at) with EMA-1 weights.
+    """The checkpoint's model (``path``: a ``.pt`` file, a DCP step directory or a run dir, local or s3://) at
+    ``resolution`` (default: the one it was trained at) with EMA-1 weights.
 
     The paper evaluates the 0.9999 EMA; ``use_ema=False`` takes the raw weights. A frozen DINOv3 is loaded
     from ``encoder_weights`` or the directory named in the checkpoint's config (never downloaded).
     Returns the model (eval mode) and the checkpoint state (``flow_config_from_state`` reads its sampler).
     """
     dev = resolve_device(device) if isinstance(device, str) else device
-    state = load_checkpoint(path, map_location="cpu")
+    state = read_checkpoint(path)  # a .pt file or a DCP checkpoint, read safely either way
     mdict = dict(state.get("model_config") or {})
     if not mdict:
         raise RuntimeError(f"{path}: checkpoint has no model_config")

@@ -198,8 +198,8 @@ DINO = {
 # imports); "x+" resumes the run directory of "x"
 FSDP_RUNS = {
     "ddp": ("ddp", FSDP_STEPS, False, {}),
-    "fsdp": ("fsdp", FSDP_STEPS, False, {}),
-    "half": ("fsdp", FSDP_STEPS // 2, False, {}),
+    "fsdp": ("fsdp", FSDP_STEPS, False, {"run.checkpoint_format": "file"}),  # gathered into one file
+    "half": ("fsdp", FSDP_STEPS // 2, False, {}),  # FSDP's default format: sharded (DCP)
     "half+": ("fsdp", FSDP_STEPS, True, {}),
     "mixed": ("ddp", FSDP_STEPS // 2, False, {}),
     "mixed+": ("fsdp", FSDP_STEPS, True, {}),  # a DDP checkpoint resumed under FSDP
@@ -254,7 +254,10 @@ def fsdp_runs(shards: Path, tmp_path_factory) -> Path:
 
 
 def _last(run: Path) -> dict:
-    return ckpt.load_checkpoint(run / "checkpoints" / "last.pt")
+    """The run's newest checkpoint, either format, as the file format's dict (a DCP one consolidated)."""
+    from pointdit.train.export import read_checkpoint
+
+    return read_checkpoint(run)
 
 
 def _close(a, b, path: str = "", rtol: float = 1e-5, atol: float = 1e-6) -> None:
@@ -313,6 +316,10 @@ def test_fsdp_checkpoint_matches_ddp(fsdp_runs: Path) -> None:
 
 def test_fsdp_resume_matches_uninterrupted(fsdp_runs: Path) -> None:
     full = _last(fsdp_runs / "fsdp")
+    # FSDP's default writes sharded step directories; "mixed" resumed a DDP run's file into that format
+    assert (fsdp_runs / "half" / "checkpoints" / "step_00000004" / ".metadata").is_file()
+    assert (fsdp_runs / "mixed" / "checkpoints" / "step_00000002.pt").is_file()
+    assert (fsdp_runs / "mixed" / "checkpoints" / "step_00000004" / ".metadata").is_file()
     for resumed_run in ("half", "mixed"):  # an FSDP and a DDP checkpoint, each resumed under FSDP
         resumed = _last(fsdp_runs / resumed_run)
         assert resumed["step"] == FSDP_STEPS
