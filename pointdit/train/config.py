@@ -96,6 +96,20 @@ class RunSection:
     precision: str = checked("bf16", choices=("bf16", "fp32"))  # bf16 autocast on CUDA; CPU always fp32
     compile: bool = False
     parallel: str = checked("ddp", choices=("ddp", "fsdp"))  # pointdit.train.distributed: when FSDP is needed
+    # file: one gathered .pt per step; dcp: sharded step directories (pointdit.train.dcp). None: dcp under FSDP
+    # or with a checkpoint_dir, else file
+    checkpoint_format: str | None = checked(None, choices=("file", "dcp"))
+    async_checkpoint: bool = False  # dcp only: write in a background thread while training goes on
+    checkpoint_dir: str | None = None  # dcp only: local or s3:// (None: RUN/checkpoints)
+
+    def resolved_checkpoint_format(self) -> str:
+        """The format this run writes (``pointdit.train.saving``); a combination that cannot work is refused."""
+        fmt = self.checkpoint_format or ("dcp" if self.parallel == "fsdp" or self.checkpoint_dir else "file")
+        if fmt == "file" and (self.checkpoint_dir or self.async_checkpoint):
+            field = "checkpoint_dir" if self.checkpoint_dir else "async_checkpoint"
+            value = self.checkpoint_dir or True
+            raise ValueError(f"run.{field}={value!r}: expected only with run.checkpoint_format=dcp")
+        return fmt
 
 
 @dataclass
@@ -126,6 +140,7 @@ class TrainConfig:
                 f"data.cache_limit={self.data.cache_limit!r}: expected null unless data.cache_dir is set"
             )
         self.model_config()
+        self.run.resolved_checkpoint_format()
         return self
 
     def model_config(self):

@@ -41,7 +41,9 @@ from pointdit.train.distributed import (
     wrap_model,
 )
 from pointdit.train.ema import EMA
+from pointdit.train.export import read_checkpoint
 from pointdit.train.log import TrainMonitor, truncate_log  # noqa: F401 - truncate_log: public here too
+from pointdit.train.saving import open_checkpointer
 from pointdit.train.state import ModelPart, OptimizerPart, TrainState
 
 # Device types on which run.precision="bf16" turns bf16 autocast on. Not the CPU: without AMX its bf16 matmuls
@@ -159,7 +161,7 @@ def init_from_stage1(model: PointDiT, path: str) -> int:
 
     Positions are derived tables, not weights: the model's own ``set_resolution`` has already built them for
     the new grid (bicubic interpolation of the 16x16 sin-cos table to 32x32, RoPE at the same positions)."""
-    state = ckpt.load_checkpoint(path)
+    state = read_checkpoint(path)  # a .pt file or a DCP checkpoint (pointdit.train.export)
     weights = state["ema1"] if state.get("ema1") else state["model"]
     model.load_trainable_state_dict({**model.trainable_state_dict(), **weights}, strict=True)
     return int(state["step"])
@@ -210,8 +212,9 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
     steps_per_epoch = state.stream.steps_per_epoch
     total_steps = cfg.run.max_steps or int(cfg.optim.epochs * steps_per_epoch)
     _open_run_dir(run_dir, cfg, info)  # only now: a bad source, model or init_from has failed before
+    saver = open_checkpointer(cfg, state, run_dir)  # file or DCP (pointdit.train.saving)
     if resume:
-        _report_resume(state.resume(run_dir), state.step, run_dir, info)
+        _report_resume(saver.resume(), state.step, run_dir, info)
     if cfg.run.compile:
         forward = torch.compile(forward)
     use_bf16 = device.type in BF16_AUTOCAST_DEVICES and cfg.run.precision == "bf16"
@@ -242,7 +245,8 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
         if monitor.picture_due(state.step):
             monitor.picture(state.step, on["image"], norm, state.ema_sample(on["image"]))
         if state.step % cfg.run.checkpoint_every == 0 or state.step == total_steps:
-            state.save(run_dir, cfg.run.keep_checkpoints)
+            saver.save()
+    saver.close()  # an asynchronous save still in flight is finished and committed
     losses = monitor.close()
     return TrainResult(state.step, losses, run_dir, all_reduce_sum_int(state.stream.skipped, info))
 
