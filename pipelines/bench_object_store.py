@@ -6,6 +6,11 @@ issued by a pool of threads (what read-ahead does), and the same from a forked c
 worker), where a client must be re-created after the fork. The server is local, so these figures measure
 the client's own overhead per request, which is what separates the two (network latency adds equally to
 both). Usage: ``python -m pipelines.bench_object_store [--size-kb 200] [--requests 200]``.
+
+``--cache`` measures the node-local shard cache instead (``datakit.store.cache``): training epochs 1 and 2
+from the S3 server with the cache (unbounded, and limited below the data) against local disk and against
+no cache, and the bytes each epoch fetched: ``python -m pipelines.bench_object_store --cache [--n 64]
+[--src 240x320] [--resolution 256] [--batch 16] [--workers 2] [--limit-fraction 0.5] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -114,10 +119,6 @@ def main(argv: list[str] | None = None) -> None:
                 )
 
 
-if __name__ == "__main__":
-    main()
-
-
 # --- the loader from the S3 server against local disk (``bench_loader --source s3``) ----------------------
 
 
@@ -191,3 +192,148 @@ def print_s3_vs_local(results: list[dict], workers: int, batch: int) -> None:
     print("-" * len(head))
     for r in results:
         print(f"{r['resolution']:>4}  {r['mode']:<30} {r['samples_per_s']:>10.1f} {r['x_local']:>8.2f}")
+
+
+# --- the node-local shard cache: epoch 1 and epoch 2 from the S3 server against local disk (``--cache``) ------
+
+
+def cache_epochs(
+    ds: Any, resolution: int, batch: int, workers: int, limit_fraction: float, cache_root: Any
+) -> list[dict]:
+    """Samples/s of training epochs 1 and 2 (full augmentation, ``workers`` DataLoader workers, a new loader
+    per epoch) from local disk, from the local S3 server without a cache, with an unbounded node-local cache
+    and with one limited to ``limit_fraction`` of the shard bytes; and the bytes each epoch fetched into
+    the cache (its ledger: every process's whole-object fetches). ``ds``: a converted dataset directory."""
+    from pathlib import Path
+
+    from datakit import PointMapStream, open_store, publish_shard
+    from datakit.store.cache import NodeCache
+    from tests.s3server import S3Server
+
+    ds, cache_root = Path(ds), Path(cache_root)
+    shard_bytes = sum(p.stat().st_size for p in (ds / "shards").rglob("*") if p.is_file())
+    preset = "stage1" if resolution <= 256 else "stage2"
+    out: list[dict] = []
+    saved = {k: os.environ.get(k) for k in ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")}
+    with S3Server(bucket="bench") as server:
+        os.environ.update(server.env())
+        try:
+            url = f"s3://bench/{ds.name}"
+            publish_shard(open_store(url), ds, "")
+
+            def epoch(src: str, e: int, **kw: Any) -> float:
+                probe = PointMapStream(src, resolution, augment=preset, batch_size=batch, **kw)
+                spe = probe.steps_per_epoch
+                stream = PointMapStream(
+                    src, resolution, augment=preset, batch_size=batch, steps=(e + 1) * spe, **kw
+                )
+                stream.load_state_dict(probe.state_dict(step=e * spe))
+                t = time.perf_counter()
+                n = sum(len(b["id"]) for b in stream.loader(num_workers=workers))
+                return n / (time.perf_counter() - t)
+
+            epoch(str(ds), 0)  # warm-up: the page cache holds the local shards, as it will the cache's
+            limit = max(1, int(shard_bytes * limit_fraction))
+            cases: list[tuple[str, str, dict]] = [
+                ("local disk", str(ds), {}),
+                ("S3, no cache", url, {}),
+                ("S3 + cache", url, {"cache_dir": cache_root / "unbounded"}),
+                (
+                    f"S3 + cache, limit {limit_fraction:g}x data",
+                    url,
+                    {"cache_dir": cache_root / "limited", "cache_limit": limit},
+                ),
+            ]
+            local: list[float] = []
+            for label, src, kw in cases:
+                for e in (0, 1):
+                    node = NodeCache(kw["cache_dir"]) if "cache_dir" in kw else None
+                    before = node.usage().fetched_bytes if node else 0
+                    rate = epoch(src, e, **kw)
+                    if label == "local disk":
+                        local.append(rate)
+                    row = {"mode": label, "epoch": e + 1, "samples_per_s": rate, "x_local": rate / local[e]}
+                    if node is not None:
+                        usage = node.usage()
+                        row.update(fetched_bytes=usage.fetched_bytes - before, cached_bytes=usage.used)
+                    out.append({**row, "resolution": resolution, "shard_bytes": shard_bytes})
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    return out
+
+
+def print_cache_epochs(results: list[dict], workers: int, batch: int) -> None:
+    r0 = results[0]
+    print(
+        f"\nnode-local shard cache: S={r0['resolution']}, {r0['shard_bytes'] / 1e6:.1f} MB of shards on the local "
+        f"S3 server (moto on 127.0.0.1, started here); full augmentation, DataLoader x{workers}, batch {batch}, "
+        "a new loader per epoch, wall time"
+    )
+    head = (
+        f"{'source':<32} {'epoch':>5} {'samples/s':>10} {'x local':>8} {'MB fetched':>11} {'MB cached':>10}"
+    )
+    print(head)
+    print("-" * len(head))
+    for r in results:
+        fetched = f"{r['fetched_bytes'] / 1e6:>11.2f}" if "fetched_bytes" in r else f"{'-':>11}"
+        cached = f"{r['cached_bytes'] / 1e6:>10.2f}" if "cached_bytes" in r else f"{'-':>10}"
+        print(
+            f"{r['mode']:<32} {r['epoch']:>5} {r['samples_per_s']:>10.1f} {r['x_local']:>8.2f} {fetched} {cached}"
+        )
+
+
+def cache_main(argv: list[str]) -> None:
+    """``python -m pipelines.bench_object_store --cache [--n 64] [--src 240x320] [--resolution 256] ...``"""
+    import dataclasses
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from datakit.convert.engine import ConvertConfig, convert
+    from datakit.synth import SynthConfig, write_raw
+    from pipelines.bench_loader import _parse_hw
+
+    ap = argparse.ArgumentParser(description="the node-local shard cache: epoch 1 and 2 against local disk")
+    ap.add_argument("--cache", action="store_true")
+    ap.add_argument("--out", default=None, help="where the procedural shards go (default: a temporary dir)")
+    ap.add_argument("--n", type=int, default=64, help="procedural scenes (one epoch)")
+    ap.add_argument("--src", default="240x320", help="source HxW")
+    ap.add_argument("--resolution", type=int, default=256)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--limit-fraction", type=float, default=0.5, help="the limited cache's size / the shards'"
+    )
+    ap.add_argument(
+        "--shard-size", type=int, default=8, help="samples per shard (a shard file is a cache entry)"
+    )
+    ap.add_argument("--json", default=None, help="also write the results here")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        out, hw = Path(args.out) if args.out else Path(tmp), _parse_hw(args.src)
+        ds = out / f"procedural_{hw[0]}x{hw[1]}_n{args.n}_s{args.shard_size}"
+        if not (ds / "manifest.parquet").exists():
+            raw = out / f"raw_{hw[0]}x{hw[1]}_n{args.n}"
+            write_raw(
+                raw,
+                SynthConfig(n=args.n, size=hw, seed=0, workers=min(4, os.cpu_count() or 1)),
+                progress=False,
+            )
+            cfg = ConvertConfig(source="procedural", src=raw, out=ds, use_ray=False, progress=False)
+            convert(dataclasses.replace(cfg, shard_size=args.shard_size))
+        results = cache_epochs(
+            ds, args.resolution, args.batch, args.workers, args.limit_fraction, Path(tmp) / "cache"
+        )
+    print_cache_epochs(results, args.workers, args.batch)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    import sys
+
+    cache_main(sys.argv[1:]) if "--cache" in sys.argv[1:] else main()

@@ -102,8 +102,8 @@ class Ledger:
     """The directory-wide account kept in ``cache.lock`` (read and written under its lock)."""
 
     used: int = 0  # bytes of every file under data/ (entries and sized temporaries)
-    fetched_bytes: int = 0  # by every process that used this directory
-    fetched_objects: int = 0
+    fetched_bytes: int = 0  # from the remote store, by every process that used this directory (cached or not)
+    fetched_objects: int = 0  # whole objects among them
 
 
 class NodeCache:
@@ -183,6 +183,7 @@ class NodeCache:
             self.stats.uncached += 1
             data = direct()
             self.stats.fetched_bytes += len(data)
+            self._count(len(data), 0)
             return data
         path = self.entry_path(url)
         data = self._read_entry(path, start, length)
@@ -202,7 +203,9 @@ class NodeCache:
             blob = fetch()
             self.stats.fetched_bytes += len(blob)
             if fd is None or not self._install(path, blob):
-                if fd is not None:
+                if fd is None:
+                    self._count(len(blob), 1)
+                else:
                     self._uncached.add(url)
                 self.stats.uncached += 1
             else:
@@ -240,6 +243,7 @@ class NodeCache:
         """Write ``blob`` as the entry ``path`` (caller holds its fill lock); False if it was not cached."""
         size = len(blob)
         if self.limit is not None and size > self.limit * (1 - HEADROOM):
+            self._count(size, 1)
             return False
         path.parent.mkdir(exist_ok=True)
         tmp = temp_path(path)
@@ -274,6 +278,13 @@ class NodeCache:
                     tmp.unlink(missing_ok=True)
             else:
                 tmp.unlink(missing_ok=True)
+
+    def _count(self, nbytes: int, objects: int) -> None:
+        """Record bytes fetched without filling an entry (they count in the node's traffic all the same)."""
+        with self._accounting() as ledger:
+            if ledger is not None:
+                ledger.fetched_bytes += nbytes
+                ledger.fetched_objects += objects
 
     def _scan(self) -> tuple[int, list[tuple[int, str, Path, int]]]:
         """(bytes under data/, evictable entries as (mtime ns, name, path, size)); removes dead temporaries."""
