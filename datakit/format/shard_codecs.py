@@ -4,8 +4,9 @@ Measured on 512x512 procedural samples (``pipelines/bench_convert.py``, docs/dec
 points as interleaved float16 + zstd (1.03 MB a sample) and the image as raw bytes + zstd (0.64 MB), 2.7x the
 raw PNGs. Both codecs here are lossless on what they are given (the float16 or float32 points, the uint8
 image); each is a zarr v3 array -> bytes codec, registered with zarr under its name
-(``register_zarr_codecs()``) so that zarr's own API reads the same stores, and decoded with plain numpy +
-numcodecs by the direct reader (``datakit.format.shard_direct``).
+(``register_zarr_codecs()``, and found by zarr itself through the ``zarr.codecs`` entry points in
+pyproject.toml, so ``zarr.open_group`` reads a shard with no datakit import) so that zarr's own API reads the
+same stores, and decoded with plain numpy + numcodecs by the direct reader (``datakit.format.shard_direct``).
 
 ``datakit.pointmap`` (chunk (..., H, W, 3), float16 or float32). Per coordinate plane, the float bits (as
 unsigned integers of the same width) are predicted:
@@ -372,6 +373,9 @@ def _zarr_codecs() -> tuple[type, type]:
         def _decode(self, data, spec):
             return decode_image(data, spec.shape)
 
+    # named as the entry points name them (module:attribute, see __getattr__)
+    for cls in (PointMapCodec, ImageCodec):
+        cls.__qualname__ = cls.__name__
     from zarr.registry import register_codec
 
     register_codec(POINTMAP_CODEC, PointMapCodec)
@@ -381,6 +385,20 @@ def _zarr_codecs() -> tuple[type, type]:
 
 
 _CODECS: tuple[type, type] | None = None
+_CODEC_NAMES = ("PointMapCodec", "ImageCodec")
+
+
+def __getattr__(name: str) -> type:
+    """``PointMapCodec`` / ``ImageCodec``: the zarr codec classes, built on first use.
+
+    The ``zarr.codecs`` entry points in pyproject.toml name them, so zarr finds the codecs of a format-2 shard
+    where datakit is installed, without a datakit import by the user: zarr imports this module (numpy only:
+    no zarr work, no torch, no OpenCV at import) and takes the attribute, which builds and registers the
+    classes once. The entry point, ``register_zarr_codecs()`` and the shard writer all register the same two
+    class objects under the same names, so zarr never sees two implementations of one codec."""
+    if name in _CODEC_NAMES:
+        return _zarr_codecs()[_CODEC_NAMES.index(name)]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def register_zarr_codecs() -> None:
