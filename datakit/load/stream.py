@@ -61,7 +61,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from datakit.format.shards import MASK_SKY, MASK_VALID, DirectArray, ShardCache  # noqa: F401 - re-exported
@@ -303,6 +305,8 @@ class PointMapStream(IterableDataset):
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
         wid, nworkers = (info.id, info.num_workers) if info is not None else (0, 1)
+        if info is not None:
+            single_threaded_worker()
         self._reader()
         end = self.num_batches()
         if not self.train and end is not None and self._step >= end:
@@ -369,6 +373,14 @@ class PointMapStream(IterableDataset):
             shared=self.share_batches and get_worker_info() is not None,
         )
         return {**batch, "step": step, "skipped": self._skips.count, "worker": worker, "pid": self._pid}
+
+
+def single_threaded_worker() -> None:
+    """A DataLoader worker computes on one thread (torch and OpenCV): W workers already keep W cores busy, and
+    threads beyond that only wait in lock-step for cores the trainer and the other workers hold. torch sets
+    its workers to 1 thread itself; OpenCV's pool size is inherited at fork from whatever the parent set."""
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
 
 
 class StreamLoader:

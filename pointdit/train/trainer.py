@@ -16,6 +16,7 @@ ranks' shards; a checkpoint is gathered into the same single file as under DDP, 
 
 from __future__ import annotations
 
+import os
 import random
 from dataclasses import dataclass
 from pathlib import Path
@@ -199,10 +200,26 @@ def build_state(cfg: TrainConfig, info: DistInfo, resume: bool = False) -> tuple
 def train(cfg: TrainConfig, resume: bool = False) -> TrainResult:
     cfg.validate()  # the whole config, before a process group, a model or a file exists
     info = init_distributed(cfg.run.device)
+    threads = torch.get_num_threads()
     try:
+        torch.set_num_threads(cpu_threads(info.device, threads))
         return _train(cfg, info, resume)
     finally:
+        torch.set_num_threads(threads)  # the caller's setting back (the demo evaluates in this process)
         cleanup()
+
+
+def cpu_threads(device: torch.device, current: int) -> int:
+    """Intra-op threads to train with: 1 on the CPU unless ``OMP_NUM_THREADS`` is set, else ``current``.
+
+    Why: torch splits each CPU op over its OpenMP threads in lock-step (a parallel region ends when its slowest
+    thread does, the others spinning meanwhile), so when other work takes one of the cores every op waits for
+    a descheduled thread. Beside other jobs on 2 cores the tiny model trained 4-7x faster on 1 thread than on
+    2 (``pipelines/bench_contention.py``). On a machine of its own more threads may be faster: set
+    ``OMP_NUM_THREADS=N`` (torch reads it at import) to train on N."""
+    if device.type != "cpu" or os.environ.get("OMP_NUM_THREADS"):
+        return current
+    return 1
 
 
 def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
