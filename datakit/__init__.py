@@ -19,7 +19,7 @@ from datakit.exports import lazy_exports
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:
-    from datakit.cli import run_cli
+    from datakit.cli import run_cli, show_defaults
     from datakit.exports import lazy_exports
     from datakit.fields import FieldError, Rule, build_dataclass, check_dataclass, checked, coerce_value
     from datakit.format.manifest import manifest_metadata, read_manifest
@@ -103,6 +103,7 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "lazy_exports": ("datakit.exports", "lazy_exports"),
     # the command line's error handling, shared by the `pointdit` command
     "run_cli": ("datakit.cli", "run_cli"),
+    "show_defaults": ("datakit.cli", "show_defaults"),  # every option's help shows its default
 }
 
 __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
@@ -148,6 +149,7 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "save_png",
     "seed_sequence",
     "seeded_rng",
+    "show_defaults",
     "temp_path",
     "text_size",
     "torch_seed",

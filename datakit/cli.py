@@ -1,4 +1,9 @@
-"""`datakit`: synth | convert | unlock | inspect | verify | preview | sources | mix."""
+"""`datakit`: synth | convert | unlock | inspect | verify | preview | sources | mix | query.
+
+Every command fails the same way (``run_cli``, shared with ``pointdit``): one line on stderr naming the input,
+the value and what is allowed, exit code 2; a closed output pipe (``datakit inspect ... | head``) ends the
+command quietly, as it ends a coreutils program.
+"""
 
 from __future__ import annotations
 
@@ -7,11 +12,32 @@ import sys
 import textwrap
 from pathlib import Path
 
+from datakit.fields import FieldError, Rule, check_value
+
+
+def _check_options(args: argparse.Namespace, rules: dict[str, Rule]) -> None:
+    """Refuse an integer option outside its rule, named as it was typed (``--tile-height=0: expected ...``)."""
+    for dest, rule in rules.items():
+        if getattr(args, dest) is not None:  # None: the option's "not given" default
+            check_value(getattr(args, dest), int, rule, "--" + dest.replace("_", "-"))
+
+
+def _parse_size(text: str) -> int | tuple[int, ...]:
+    parts = text.lower().split("x")
+    if len(parts) not in (1, 2) or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise FieldError("--size", text, "S or HxW, positive integers (256, 240x320)")
+    return tuple(int(p) for p in parts) if len(parts) == 2 else int(parts[0])
+
 
 def _cmd_synth(args: argparse.Namespace) -> int:
     from datakit.synth import SynthConfig, write_raw
 
-    size = tuple(int(v) for v in args.size.lower().split("x")) if "x" in args.size else int(args.size)
+    _check_options(args, {"n": Rule(ge=1), "start_index": Rule(ge=0), "workers": Rule(ge=1)})
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise FieldError(
+            "--out", args.out, "a directory (new, or a raw tree to extend); it is an existing file"
+        )
+    size = _parse_size(args.size)
     cfg = SynthConfig(
         n=args.n,
         size=size,
@@ -46,6 +72,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         shard_size=args.shard_size,
         workers=args.workers,
         address=args.address,
+        connect_timeout=args.connect_timeout,
         limit=args.limit,
         use_ray=not args.no_ray,
         progress=not args.quiet,
@@ -77,20 +104,22 @@ def _cmd_unlock(args: argparse.Namespace) -> int:
 def _cmd_inspect(args: argparse.Namespace) -> int:
     from datakit.inspect import summarize
 
-    print(summarize(args.out))
+    print(summarize(args.dataset))
     return 0
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
     from datakit.inspect import verify
 
-    result = verify(args.out, progress=not args.quiet)
+    result = verify(args.dataset, progress=not args.quiet)
     for p in result.problems[:50]:
         print(f"PROBLEM {p}")
     if len(result.problems) > 50:
         print(f"... and {len(result.problems) - 50} more problems")
     status = "OK" if result.ok else "FAILED"
-    print(f"verify {args.out}: {status}: {result.checked} samples checked, {len(result.problems)} problems")
+    print(
+        f"verify {args.dataset}: {status}: {result.checked} samples checked, {len(result.problems)} problems"
+    )
     return 0 if result.ok else 1
 
 
@@ -98,7 +127,8 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     from datakit.inspect import preview_grid
     from datakit.pictures import save_png
 
-    grid = preview_grid(args.out, n=args.n, tile_height=args.tile_height)
+    _check_options(args, {"n": Rule(ge=1), "tile_height": Rule(ge=1, le=4096)})
+    grid = preview_grid(args.dataset, n=args.n, tile_height=args.tile_height)
     path = save_png(args.png, grid)
     print(f"preview: wrote {path} ({grid.shape[1]}x{grid.shape[0]}): rgb | depth | points xyz | valid/sky")
     return 0
@@ -108,6 +138,8 @@ def _cmd_sources(args: argparse.Namespace) -> int:
     from datakit.sources import available_sources
 
     sources = {n: c for n, c in available_sources().items() if not n.startswith("_")}  # "_x": test doubles
+    if args.name and args.name not in sources:
+        raise FieldError("name", args.name, f"a dataset datakit knows: {', '.join(sources)}")
     if args.markdown:
         print(sources_markdown(sources))
         return 0
@@ -161,6 +193,56 @@ def _cmd_mix(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_query(args: argparse.Namespace) -> int:
+    from datakit.query import format_result, run_query
+
+    print(format_result(run_query(args.sql, args.root), args.format))
+    return 0
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's help ends with its default, ``(required)``, or ``(default: off)`` for a switch, unless
+    the help text says what the default is itself."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default is argparse.SUPPRESS or "default" in text:
+            return text
+        if action.required:
+            return f"{text} (required)"
+        if isinstance(action, argparse._StoreTrueAction):
+            return f"{text} (default: off)"
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return f"{text} (default: {_shown(action.default)})"
+        return text
+
+
+def _shown(default: object) -> str:
+    """A default as a user would type it: ``none`` for unset, a list's items space-separated."""
+    if default is None or default == []:
+        text = "none"
+    elif isinstance(default, list | tuple):
+        text = " ".join(str(v) for v in default)
+    else:
+        text = str(default)
+    return text.replace("%", "%%")  # argparse %-formats help strings
+
+
+def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``HelpFormatter`` for a parser and every sub-command parser under it (``pointdit`` uses it too)."""
+    parser.formatter_class = HelpFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                show_defaults(sub)
+    return parser
+
+
+DATASET_HELP = (
+    "a converted dataset: its folder (--out of `datakit convert`) or s3:// URL, or a manifest parquet"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="datakit", description="Raw RGB-D datasets -> zarr shards + parquet manifests."
@@ -170,27 +252,44 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser(
         "synth", help="render procedural RGB-D scenes (the built-in dataset) into a raw folder"
     )
-    s.add_argument("--out", required=True)
-    s.add_argument("--n", type=int, default=64)
-    s.add_argument("--size", default="256", help="S or HxW")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, help="raw folder to write (the --src of `datakit convert`)")
+    s.add_argument("--n", type=int, default=64, help="number of scenes")
+    s.add_argument("--size", default="256", help="image size: S or HxW")
+    s.add_argument("--seed", type=int, default=0, help="the scenes are a function of (seed, split, index)")
     s.add_argument("--split", default="train", help="another name renders disjoint scenes (e.g. eval)")
     s.add_argument("--start-index", type=int, default=0, help="extend an existing tree")
     s.add_argument("--workers", type=int, default=1, help="processes (the output does not depend on it)")
-    s.add_argument("--quiet", action="store_true")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_synth)
 
     c = sub.add_parser("convert", help="convert a raw dataset to shards and a manifest (Ray tasks)")
     c.add_argument("name", help="dataset name (see `datakit sources`)")
     c.add_argument("--src", required=True, help="raw dataset root, as downloaded and extracted")
-    c.add_argument("--out", required=True)
+    c.add_argument("--out", required=True, help="output folder or s3:// URL (shards, manifest.parquet, ...)")
     c.add_argument("--workers", type=int, default=None, help="local Ray CPUs (default: all cores)")
     c.add_argument(
-        "--address", default=None, help="join an existing Ray cluster (e.g. auto or ray://host:10001)"
+        "--address",
+        default=None,
+        help="join an existing Ray cluster (e.g. auto, host:6379 or ray://host:10001; default: a private "
+        "local session)",
     )
-    c.add_argument("--shard-size", type=int, default=64)
-    c.add_argument("--limit", type=int, default=None, help="convert only the first N discovered samples")
-    c.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="converter option")
+    c.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=30.0,
+        help="seconds to wait for the cluster at --address before giving up",
+    )
+    c.add_argument("--shard-size", type=int, default=64, help="samples per shard")
+    c.add_argument(
+        "--limit", type=int, default=None, help="convert only the first N discovered samples (default: all)"
+    )
+    c.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="converter option, repeatable (`datakit sources NAME` lists them; default: none)",
+    )
     c.add_argument("--no-ray", action="store_true", help="run in this process (debugging)")
     c.add_argument(
         "--points-dtype",
@@ -206,53 +305,102 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="read sample files through symbolic links that point outside --src (refused by default)",
     )
-    c.add_argument("--quiet", action="store_true")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_convert)
 
     u = sub.add_parser("unlock", help="remove the writer lock a dead conversion left on an object store")
-    u.add_argument("out")
+    u.add_argument("out", metavar="OUT", help="the conversion's --out (a folder or s3:// URL)")
     u.set_defaults(func=_cmd_unlock)
 
     i = sub.add_parser("inspect", help="summarise a converted dataset or a mixture")
-    i.add_argument("out")
+    i.add_argument("dataset", metavar="DATASET", help=DATASET_HELP + " or a mixture parquet")
     i.set_defaults(func=_cmd_inspect)
 
     v = sub.add_parser("verify", help="read every sample; non-zero exit on any problem")
-    v.add_argument("out")
-    v.add_argument("--quiet", action="store_true")
+    v.add_argument("dataset", metavar="DATASET", help=DATASET_HELP)
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_cmd_verify)
 
     pv = sub.add_parser("preview", help="picture grid: rgb | depth | points | mask")
-    pv.add_argument("out", help="conversion output dir, manifest or mixture parquet")
-    pv.add_argument("--n", type=int, default=8)
-    pv.add_argument("--out", dest="png", default="preview.png")
-    pv.add_argument("--tile-height", type=int, default=160)
+    pv.add_argument("dataset", metavar="DATASET", help=DATASET_HELP + " or a mixture parquet")
+    pv.add_argument("--n", type=int, default=8, help="samples, spread evenly over the manifest")
+    pv.add_argument("--out", dest="png", default="preview.png", help="the PNG to write")
+    pv.add_argument("--tile-height", type=int, default=160, help="height of each panel in pixels")
     pv.set_defaults(func=_cmd_preview)
 
     so = sub.add_parser("sources", help="the datasets datakit knows and the raw layout each expects")
-    so.add_argument("name", nargs="?")
-    so.add_argument("--verbose", "-v", action="store_true")
+    so.add_argument("name", nargs="?", help="one dataset: its raw layout and options (default: list all)")
+    so.add_argument("--verbose", "-v", action="store_true", help="layout and options of every dataset")
     so.add_argument("--markdown", action="store_true", help="print the README dataset table")
     so.set_defaults(func=_cmd_sources)
 
     m = sub.add_parser("mix", help="build a mixture parquet from a spec and converted datasets")
     m.add_argument("spec", help="mixture YAML (manifests/stage2.yaml)")
     m.add_argument("--root", required=True, help="folder holding one converted dataset per name")
-    m.add_argument("--out", required=True)
+    m.add_argument("--out", required=True, help="the mixture parquet to write (a path or s3:// URL)")
     m.add_argument("--allow-missing", action="store_true", help="drop missing datasets and renormalise")
     m.set_defaults(func=_cmd_mix)
-    return p
+
+    q = sub.add_parser("query", help="SQL (DuckDB) over the manifests, failures and exclusions under a root")
+    q.add_argument(
+        "sql", metavar="SQL", help="tables: manifest, failures, excluded (each with a dataset column)"
+    )
+    q.add_argument(
+        "root",
+        metavar="ROOT",
+        nargs="?",
+        default=".",
+        help="a converted dataset, a folder (or s3:// URL) of them, or one manifest/mixture parquet",
+    )
+    q.add_argument("--format", choices=("table", "csv", "json"), default="table", help="how rows are printed")
+    q.set_defaults(func=_cmd_query)
+    return show_defaults(p)
+
+
+def one_line(exc: BaseException) -> str:
+    """An error's message on one line (a KeyError's without its quotes; a multi-line one joined with "; ")."""
+    text = exc.args[0] if isinstance(exc, KeyError) and len(exc.args) == 1 else str(exc)
+    lines = [line.strip() for line in str(text).splitlines() if line.strip()]
+    return "; ".join(lines) or type(exc).__name__
+
+
+def _stdout_closed() -> bool:
+    """True when stdout is a pipe whose reader has gone (``... | head`` after head exited)."""
+    import select
+
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), 0)
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poll.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
-    """Parse, dispatch to the sub-command, and turn expected errors into one clear line and exit code 2."""
-    from datakit.store.core import StoreError  # object-store errors name bucket and key: one line too
+    """Parse, dispatch to the sub-command, and turn expected errors into one clear line and exit code 2.
+
+    Object-store, file and value errors name what failed (bucket and key, path, option and value). A reader
+    that closed our stdout ends the command quietly with 141 (128 + SIGPIPE, what a shell reports for a
+    coreutils program in ``... | head``); Ctrl-C is one line and 130."""
+    import os
 
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
-    except (FileNotFoundError, PermissionError, StoreError, KeyError, ValueError, RuntimeError) as exc:
-        print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError as exc:
+        if not _stdout_closed():  # a socket or a child's pipe, not our reader: an error like any other
+            print(f"{parser.prog} {args.command}: error: {one_line(exc)}", file=sys.stderr)
+            return 2
+        devnull = os.open(os.devnull, os.O_WRONLY)  # the interpreter's final flush must not fail again
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except KeyboardInterrupt:
+        print(f"{parser.prog} {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (OSError, KeyError, ValueError, RuntimeError) as exc:  # StoreError is an OSError
+        print(f"{parser.prog} {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
 
 
@@ -264,4 +412,13 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["main", "build_parser", "run_cli", "sources_markdown", "Path"]
+__all__ = [
+    "HelpFormatter",
+    "main",
+    "build_parser",
+    "one_line",
+    "run_cli",
+    "show_defaults",
+    "sources_markdown",
+    "Path",
+]

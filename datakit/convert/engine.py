@@ -51,6 +51,7 @@ class ConvertConfig:
     shard_size: int = 64
     workers: int | None = None  # local Ray CPUs; None = all cores
     address: str | None = None  # join an existing Ray cluster
+    connect_timeout: float | None = 30.0  # seconds to wait for that cluster (None: Ray's own, unbounded)
     limit: int | None = None  # convert only the first N discovered samples
     use_ray: bool = True
     progress: bool = True
@@ -290,6 +291,7 @@ def check_config(cfg: ConvertConfig) -> None:
     """Refuse a bad configuration before anything is read or written; each error names field and value."""
     for name, typ in (("shard_size", int), ("limit", int | None), ("workers", int | None)):  # None: all
         check_value(getattr(cfg, name), typ, Rule(ge=1), name)  # "limit=0: expected an integer >= 1 or null"
+    check_value(cfg.connect_timeout, float | None, Rule(gt=0), "connect_timeout")
     if not is_url(cfg.out) and Path(cfg.out).exists() and not Path(cfg.out).is_dir():
         raise ValueError(
             f"out={str(cfg.out)!r} is an existing file; --out must be a directory (new or a "
@@ -304,17 +306,43 @@ def convert(cfg: ConvertConfig) -> ConversionReport:
     source_cls = get_source(cfg.source)
     source = source_cls(cfg.src, build_options(source_cls, cfg.options))  # options are validated here
     source.check_root()
-    with writer_lock(cfg.out):
+    created = not is_url(cfg.out) and not os.path.lexists(cfg.out)  # this run makes the folder
+    with writer_lock(cfg.out, remove_empty=True):
         out = out_location(cfg.out)
         if not is_url(out):  # an object store has no temporaries: shards are uploaded from a local temp dir
             remove_stale_temps(out)
+        done = False
         try:
-            return _convert_locked(cfg, source, out, t0)
+            report = _convert_locked(cfg, source, out, t0)
+            done = True
+            return report
         except OSError as exc:
             if exc.errno == errno.ENOSPC and not isinstance(exc, DiskFull):
                 what = Path(exc.filename).name if exc.filename else "the manifest"
                 raise DiskFull(f"no space left on device while writing {what} under {out}") from exc
             raise
+        finally:
+            if created and not done:  # failed: leave no empty folder behind
+                remove_unpublished(Path(out))  # (the writer lock goes with the folder, datakit.store.lock)
+
+
+def remove_unpublished(out: Path) -> bool:
+    """Empty ``out`` (bar its writer lock, which the lock removes with the folder) when it holds nothing but
+    what a run writes before its first shard is published: ``plan.json``, empty ``parts/`` and ``shards/``,
+    this engine's temporaries. True if it did; anything else there keeps the folder as it is."""
+    from datakit.store.lock import LOCK_NAME
+
+    ours = {LOCK_NAME, PLAN_FILE}
+    for p in out.rglob("*"):
+        rel = p.relative_to(out)
+        temp = any(parse_temp_name(part) is not None for part in rel.parts)
+        if p.is_symlink() or (p.is_file() and rel.as_posix() not in ours and not temp):
+            return False
+    (out / PLAN_FILE).unlink(missing_ok=True)
+    for sub in (PARTS_DIR, SHARDS_DIR):
+        if (out / sub).is_dir():
+            shutil.rmtree(out / sub)
+    return True
 
 
 def remove_stale_temps(out: Path) -> list[Path]:

@@ -8,6 +8,12 @@ that switch for the duration of ``ray.init`` (Ray's child processes inherit it),
 the session listens on 127.0.0.1 only. Joining a cluster with ``--address`` is left exactly as the user
 configured it (``init_cluster``; a loopback address is kept literal, which Ray would otherwise rewrite).
 
+Joining is bounded in time: ``ray.init(address=...)`` waits without end on an address where no cluster
+answers (``127.0.0.1:1`` held a conversion past 120 s). ``init_cluster`` first asks the address for a gRPC
+server's greeting (Ray's GCS and its client server both speak gRPC: an HTTP/2 SETTINGS frame answers the
+HTTP/2 preface), so a refused, silent or non-Ray address is one line at once or after ``timeout`` seconds,
+and then runs ``ray.init`` itself under the same deadline (``--connect-timeout``, default 30 s).
+
 Second, a driver killed with ``kill -9`` takes its GCS and raylet with it, but Ray's two agents
 (``ray::DashboardAgent``, ``ray::RuntimeEnvAgent``) notice within ~2 s and then block for up to 60 s in a
 hard-coded ``publish_error(..., timeout=60)`` to the GCS that is already gone. ``init_local`` therefore
@@ -19,10 +25,13 @@ pid is never hit), and nothing else.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -31,6 +40,7 @@ from pathlib import Path
 from datakit.processes import start_ticks
 
 LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+CONNECT_TIMEOUT = 30.0  # seconds a conversion waits for the cluster named by --address
 _watchdog: subprocess.Popen | None = None
 
 
@@ -52,18 +62,108 @@ def init_local(num_cpus: int | None = None, **kwargs) -> None:
     _watchdog = _start_watchdog(started)
 
 
-def init_cluster(address: str) -> None:
-    """Join an existing cluster at ``address`` exactly as given. Ray rewrites a loopback address
-    (127.0.0.1:6379) to this machine's network address, where a cluster bound to loopback does not
-    listen; the switch keeps it literal. Any other address is passed through untouched."""
+class ClusterUnreachable(RuntimeError):
+    """No Ray cluster answered at the address within the connect timeout."""
+
+
+def init_cluster(address: str, timeout: float | None = CONNECT_TIMEOUT) -> None:
+    """Join an existing cluster at ``address`` exactly as given, within ``timeout`` seconds (None: Ray's own
+    waiting, unbounded). Ray rewrites a loopback address (127.0.0.1:6379) to this machine's network address,
+    where a cluster bound to loopback does not listen; the switch keeps it literal. Any other address is
+    passed through untouched."""
     import ray
 
-    host = address.split("://", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    host, port = split_address(address)
+    deadline = None if timeout is None else time.monotonic() + timeout
+    if port is not None and timeout is not None:
+        probe_grpc(address, host, port, timeout)
     if host in ("localhost", "::1") or host.startswith("127."):
         with _loopback():
-            ray.init(address=address, log_to_driver=False)
+            _bounded(lambda: ray.init(address=address, log_to_driver=False), address, timeout, deadline)
     else:
-        ray.init(address=address, log_to_driver=False)
+        _bounded(lambda: ray.init(address=address, log_to_driver=False), address, timeout, deadline)
+
+
+def split_address(address: str) -> tuple[str, int | None]:
+    """(host, port) of ``host:port``, ``ray://host:port`` or ``[v6]:port``; port None where there is none
+    (``auto``: Ray looks the address up itself)."""
+    rest = address.split("://", 1)[-1]
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isdigit():
+        return rest.strip("[]"), None
+    return host.strip("[]"), int(port)
+
+
+def probe_grpc(address: str, host: str, port: int, timeout: float) -> None:
+    """Refuse (``ClusterUnreachable``, one line) an address where no gRPC server greets us within ``timeout``:
+    send the HTTP/2 connection preface and an empty SETTINGS frame, expect a SETTINGS frame back."""
+    why = f"see `ray status --address {address}` on the cluster; --connect-timeout sets the wait"
+    try:
+        with socket.create_connection((host, port), timeout=timeout) as sock:
+            sock.settimeout(timeout)
+            sock.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00")
+            head = b""
+            while len(head) < 9:
+                chunk = sock.recv(9 - len(head))
+                if not chunk:
+                    raise ClusterUnreachable(
+                        f"--address {address}: the server there closed the connection; it is not a Ray "
+                        f"cluster (expected its GCS or client port; {why})"
+                    )
+                head += chunk
+    except TimeoutError:
+        raise ClusterUnreachable(
+            f"--address {address}: no Ray cluster answered within {timeout:g} s ({why})"
+        ) from None
+    except OSError as exc:
+        reason = exc.strerror or str(exc) or type(exc).__name__
+        raise ClusterUnreachable(f"--address {address}: cannot connect: {reason} ({why})") from None
+    if head[3] != 0x04:
+        raise ClusterUnreachable(
+            f"--address {address}: the server there does not speak gRPC; it is not a Ray cluster ({why})"
+        )
+
+
+class _NoThreadWarning(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "SIGTERM handler is not set" not in record.getMessage()
+
+
+def _bounded(join, address: str, timeout: float | None, deadline: float | None) -> None:
+    """``join()`` (``ray.init``) in a helper thread, waited on until ``deadline``. A join still waiting then is
+    left behind (a daemon thread; the command exits on the error) and reported in one line."""
+    if timeout is None or deadline is None:
+        join()
+        return
+    if threading.current_thread() is threading.main_thread():
+        # what ray.init does in the main thread: SIGTERM exits cleanly (atexit handlers run)
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(signum))
+    failure: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            join()
+        except BaseException as exc:  # noqa: BLE001 - handed to the waiting thread
+            failure.append(exc)
+
+    quiet = _NoThreadWarning()
+    worker_log = logging.getLogger("ray._private.worker")
+    worker_log.addFilter(quiet)
+    try:
+        thread = threading.Thread(target=run, name="ray-init", daemon=True)
+        thread.start()
+        thread.join(max(0.0, deadline - time.monotonic()))
+    finally:
+        worker_log.removeFilter(quiet)
+    if thread.is_alive():
+        raise ClusterUnreachable(
+            f"--address {address}: the Ray cluster did not accept this driver within {timeout:g} s "
+            "(--connect-timeout sets the wait)"
+        )
+    if failure:
+        exc = failure[0]
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        raise ClusterUnreachable(f"--address {address}: could not join the Ray cluster: {msg}") from exc
 
 
 @contextmanager

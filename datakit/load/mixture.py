@@ -201,8 +201,11 @@ def load_spec(path: str | Path) -> MixtureSpec:
         raise FileNotFoundError(f"no mixture spec at {p}")
     try:
         data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        raise SpecError(f"{p}: not valid YAML: {exc}") from exc
+    except yaml.YAMLError as exc:  # one line: the problem and where (PyYAML's own text spans lines)
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise SpecError(f"{p}: not valid YAML: {problem}{where}") from None
     return parse_spec(data, str(p))
 
 

@@ -6,7 +6,9 @@ at once, with a message naming the holder (pid, host, start time, command).
 
 * Local directory: ``fcntl.flock`` on ``OUT/.writer.lock``. The kernel drops the lock when the holder exits
   (even on ``kill -9``), so a local lock is never stale; the file's JSON content only names the holder.
-  Over NFS, Linux emulates ``flock`` with POSIX byte-range locks, which the server arbitrates.
+  Over NFS, Linux emulates ``flock`` with POSIX byte-range locks, which the server arbitrates. With
+  ``remove_empty``, a folder the lock created is removed with the lock file on release when nothing else
+  was left in it (a conversion that failed before writing anything).
 * Object store (``s3://...``): there is no flock, so the lock is an object created with a conditional put
   (``Store.create_exclusive``: "only if absent") holding pid, host, time and a random token. It is deleted
   when the run ends. A run killed with ``kill -9`` leaves it behind: a later run on the *same host* whose
@@ -57,20 +59,23 @@ def describe_holder(raw: bytes | str) -> str:
 
 
 @contextmanager
-def writer_lock(out: str | os.PathLike, purpose: str = "datakit convert") -> Iterator[dict]:
+def writer_lock(
+    out: str | os.PathLike, purpose: str = "datakit convert", remove_empty: bool = False
+) -> Iterator[dict]:
     """Hold the exclusive writer lock of ``out`` (a directory or an object-store URL) inside the block."""
     if is_url(out):
         with store_lock(open_store(out), purpose) as holder:
             yield holder
         return
-    with _local_lock(Path(out), purpose) as holder:
+    with _local_lock(Path(out), purpose, remove_empty) as holder:
         yield holder
 
 
 @contextmanager
-def _local_lock(out: Path, purpose: str) -> Iterator[dict]:
+def _local_lock(out: Path, purpose: str, remove_empty: bool = False) -> Iterator[dict]:
     import fcntl
 
+    created = remove_empty and not os.path.lexists(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / LOCK_NAME
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -90,6 +95,9 @@ def _local_lock(out: Path, purpose: str) -> Iterator[dict]:
             yield holder
         finally:
             os.ftruncate(fd, 0)  # no holder named once released (the kernel releases the lock on close)
+            if created and os.listdir(out) == [LOCK_NAME]:  # a folder made for a run that wrote nothing
+                path.unlink()  # still holding the lock, so no other writer is inside
+                out.rmdir()
     finally:
         os.close(fd)
 
