@@ -116,6 +116,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         print(f"PROBLEM {p}")
     if len(result.problems) > 50:
         print(f"... and {len(result.problems) - 50} more problems")
+    for note in result.notes:
+        print(f"NOTE {note}")
     status = "OK" if result.ok else "FAILED"
     print(
         f"verify {args.dataset}: {status}: {result.checked} samples checked, {len(result.problems)} problems"

@@ -109,6 +109,7 @@ def _summarize_table(table, label: str) -> str:
 class VerifyResult:
     checked: int = 0
     problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # what was not checked (a manifest without a checksum)
 
     @property
     def ok(self) -> bool:
@@ -117,16 +118,22 @@ class VerifyResult:
 
 def verify(out: str | Path, progress: bool = True) -> VerifyResult:
     """Open every manifest row's sample (checksums, finiteness, shard path) and check it against its row;
-    count problems, never stop early."""
+    count problems, never stop early. A manifest that fails its own checksum, or is no parquet, raises (one
+    line naming the file): no row of it can be trusted, so there is nothing to check."""
     from tqdm.auto import tqdm
 
     out = out_location(out)
     result = VerifyResult()
     try:
         table = mf.read_manifest(out)
+    except ValueError:  # damaged (checksum mismatch) or not parquet: the message names the file
+        raise
     except Exception as exc:  # noqa: BLE001
         result.problems.append(f"manifest unreadable: {exc}")
         return result
+    located = mf.resolve_manifest(out)
+    if mf.checksum_state(located) == "unverified":
+        result.notes.append(f"{located}: written before manifests carried checksums; its rows are unverified")
     rows = table.to_pylist()
     prov = mf.read_provenance(out)
     counts = prov.get("counts")

@@ -90,7 +90,9 @@ def flag_as_benchmark(out: Path, name: str) -> Path:
     table = table.set_column(
         table.schema.get_field_index("meta_json"), "meta_json", pa.array(metas, pa.string())
     )
-    pq.write_table(table, path)
+    from datakit.format.manifest import write_table_at  # the edited rows get a checksum of their own
+
+    write_table_at(path, table)
     return out
 
 

@@ -242,8 +242,10 @@ def test_shard_paths_outside_the_root_are_refused(tmp_path: Path, caplog) -> Non
     rows = table.to_pylist()
     rows[0]["shard"] = "../../outside/" + SHARD
     rows[1]["shard"] = str(outside / SHARD)  # absolute
-    pq.write_table(
-        pq.read_table(ds / "manifest.parquet").from_pylist(rows, schema=table.schema), ds / "manifest.parquet"
+    from datakit.format.manifest import write_table_at  # a crafted manifest with a checksum of its own
+
+    write_table_at(
+        ds / "manifest.parquet", pq.read_table(ds / "manifest.parquet").from_pylist(rows, schema=table.schema)
     )
     result = verify(ds, progress=False)
     assert len(result.problems) == 2 and all("refused" in p for p in result.problems)

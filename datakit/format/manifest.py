@@ -7,7 +7,9 @@ version and the manifest format. ``failures.parquet`` has one row per sample tha
 
 Every file here is read and written by location, a local path or an object-store URL
 (``s3://bucket/prefix/manifest.parquet``), through ``datakit.store.core``: a whole-object write (atomic
-locally, one PUT on S3), so a reader never sees half a manifest.
+locally, one PUT on S3), so a reader never sees half a manifest. Every table is written with Parquet page
+checksums and a digest of its decoded columns and metadata (``datakit.format.checksum``), and every read here
+checks both: a damaged file is refused in one line, never read as different values.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from datakit.format import checksum
 from datakit.format.shards import POINTS_DTYPE, StoredSample
 from datakit.schema import Sample
 from datakit.store.core import Store, StoreError, is_url, join_location, split_location
@@ -117,9 +120,9 @@ def _json_default(obj: Any) -> Any:
 
 
 def table_bytes(table: pa.Table) -> bytes:
-    """A table as parquet bytes (zstd), ready for one whole-object write."""
+    """A table as parquet bytes (zstd, page checksums, the digest record), ready for one whole-object write."""
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink, compression="zstd")
+    pq.write_table(checksum.seal(table), sink, compression="zstd", write_page_checksum=True)
     return sink.getvalue().to_pybytes()
 
 
@@ -161,7 +164,7 @@ def _as_parquet(location: str | Path, expected: str) -> Iterator[None]:
         yield
     except (FileNotFoundError, StoreError):
         raise
-    except (pa.ArrowInvalid, OSError) as exc:
+    except (pa.ArrowException, OSError, UnicodeDecodeError) as exc:  # a damaged footer: names not text
         p = str(location)
         what = _describe_file(p) if not is_url(p) else f"unreadable as parquet ({exc})"
         raise ValueError(f"{p}: {what}, not parquet; expected {expected}") from None
@@ -170,21 +173,51 @@ def _as_parquet(location: str | Path, expected: str) -> Iterator[None]:
 def read_table_at(
     location: str | Path, columns: list[str] | None = None, expected: str = PARQUET_EXPECTED
 ) -> pa.Table:
-    """Read a parquet file from a path or URL (a URL is fetched whole, through ``datakit.store.core``)."""
-    with _as_parquet(location, expected):
+    """Read a parquet file from a path or URL (a URL is fetched whole, through ``datakit.store.core``), checked
+    against its checksums (the columns read and the metadata); the table's metadata is without the record."""
+    with _as_parquet(location, expected), checksum.page_checks(location):
         if not is_url(location):
-            return pq.read_table(str(location), columns=columns)
-        store, key = split_location(location)
-        return pq.read_table(pa.BufferReader(store.read_bytes(key)), columns=columns)
+            table = pq.read_table(str(location), columns=columns, page_checksum_verification=True)
+        else:
+            store, key = split_location(location)
+            source = pa.BufferReader(store.read_bytes(key))
+            table = pq.read_table(source, columns=columns, page_checksum_verification=True)
+    checksum.check_table(location, table, full=columns is None, head=lambda: file_head(location))
+    return table.replace_schema_metadata(checksum.strip(table.schema.metadata))
+
+
+def checksum_state(location: str | Path) -> str:
+    """ "verified" when the file carries a checksum record (``read_table_at`` checks it), "unverified" for a
+    file written before checksums; a damaged record raises ``checksum.ChecksumError``."""
+    with _as_parquet(location, PARQUET_EXPECTED):
+        meta = _raw_schema(location).metadata
+    record = checksum.read_record(location, meta, lambda: file_head(location))
+    return "unverified" if record is None else "verified"
+
+
+def file_head(location: str | Path, n: int = 64) -> bytes:
+    """A file's first ``n`` bytes (one ranged GET from a URL)."""
+    if not is_url(location):
+        with open(location, "rb") as f:
+            return f.read(n)
+    store, key = split_location(location)
+    return store.read_range(key, 0, min(n, store.size(key)))
+
+
+def _raw_schema(location: str | Path) -> pa.Schema:
+    if not is_url(location):
+        return pq.read_schema(str(location))
+    store, key = split_location(location)
+    return pq.read_schema(pa.PythonFile(StoreFile(store, key), mode="r"))
 
 
 def read_schema_at(location: str | Path, expected: str = PARQUET_EXPECTED) -> pa.Schema:
-    """A parquet file's schema (with metadata) from a path or URL: from a URL only the footer is fetched."""
+    """A parquet file's schema (with metadata) from a path or URL: from a URL only the footer is fetched. The
+    metadata is checked against the checksum record (its digest needs only the footer) and returned without it."""
     with _as_parquet(location, expected):
-        if not is_url(location):
-            return pq.read_schema(str(location))
-        store, key = split_location(location)
-        return pq.read_schema(pa.PythonFile(StoreFile(store, key), mode="r"))
+        schema = _raw_schema(location)
+    checksum.check_schema(location, schema, lambda: file_head(location))
+    return schema.with_metadata(checksum.strip(schema.metadata) or {})
 
 
 class StoreFile(io.RawIOBase):
@@ -309,7 +342,7 @@ def manifest_metadata(path: str | Path) -> dict[str, str]:
 def _read_optional_table(out: str | Path, name: str) -> list[dict]:
     loc = join_location(out, name)
     if not is_url(loc):
-        return pq.read_table(loc).to_pylist() if Path(loc).exists() else []
+        return read_table_at(loc).to_pylist() if Path(loc).exists() else []
     try:
         return read_table_at(loc).to_pylist()
     except FileNotFoundError:
