@@ -13,11 +13,15 @@ at once, with a message naming the holder (pid, host, start time, command).
   (``Store.create_exclusive``: "only if absent") holding pid, host, time and a random token. It is deleted
   when the run ends. A run killed with ``kill -9`` leaves it behind: a later run on the *same host* whose
   recorded pid is no longer alive breaks it by itself; otherwise ``datakit unlock OUT`` removes it (only do
-  that when you know the holder is dead).
+  that when you know the holder is dead). Breaking is read, delete, create, which is not atomic: two
+  processes that both saw the stale record could each delete what the other created. So a break is done
+  only by the one process whose conditional put of that record's break marker succeeds (``_break``), with
+  conditional puts alone, as S3 offers them.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import socket
@@ -32,6 +36,8 @@ from datakit.processes import pid_alive
 from datakit.store.core import Store, is_url, open_store
 
 LOCK_NAME = ".writer.lock"
+_ATTEMPTS = 4  # looks at the lock before giving up (each after a release or a break raced ours)
+_MAX_DEPTH = 3  # break markers of break markers: one more level per breaker that died mid-break
 
 
 class OutputLocked(RuntimeError):
@@ -107,25 +113,76 @@ def store_lock(store: Store, purpose: str = "datakit convert") -> Iterator[dict]
     """The object-store lock: a conditional put of ``.writer.lock``, deleted on release (see module doc)."""
     holder = _holder_info(purpose)
     data = json.dumps(holder).encode()
-    if not store.create_exclusive(LOCK_NAME, data):
-        try:
-            raw = store.read_bytes(LOCK_NAME)
-        except (OSError, FileNotFoundError):
-            raw = b""
-        if not _stale_here(raw) or not _break(store, raw) or not store.create_exclusive(LOCK_NAME, data):
-            raise OutputLocked(
-                f"{store.url} is being written by another conversion: {describe_holder(raw)}; wait for it to "
-                f"finish, or if that process is dead, remove the lock with `datakit unlock {store.url}`"
-            )
+    _take(store, LOCK_NAME, data, depth=0)
     try:
         yield holder
     finally:
-        try:
-            current = store.read_bytes(LOCK_NAME)
-        except (OSError, FileNotFoundError):
-            current = b""
-        if current == data:  # never delete a lock someone else took after ours was broken
+        # never delete a lock someone else took: ours is only ever broken as stale, and we are alive
+        if _read(store, LOCK_NAME) == data:
             store.delete(LOCK_NAME)
+
+
+def _read(store: Store, key: str) -> bytes | None:
+    try:
+        return store.read_bytes(key)
+    except FileNotFoundError:
+        return None
+
+
+def _busy(store: Store, raw: bytes) -> OutputLocked:
+    return OutputLocked(
+        f"{store.url} is being written by another conversion: {describe_holder(raw)}; wait for it to "
+        f"finish, or if that process is dead, remove the lock with `datakit unlock {store.url}`"
+    )
+
+
+def _take(store: Store, key: str, data: bytes, depth: int) -> None:
+    """Create ``key`` holding ``data``, breaking it first when it names a dead process on this host; raise
+    ``OutputLocked`` naming the holder otherwise. ``depth``: how many break markers deep this call is."""
+    for _ in range(_ATTEMPTS):
+        if store.create_exclusive(key, data):
+            return
+        raw = _read(store, key)
+        if raw is None:
+            continue  # released between our put and our read: put again
+        if not _stale_here(raw):
+            raise _busy(store, raw)
+        if _break(store, key, raw, data, depth):
+            return
+    raise _busy(store, _read(store, key) or b"")
+
+
+def _break(store: Store, key: str, raw: bytes, data: bytes, depth: int) -> bool:
+    """Replace the stale record ``raw`` at ``key`` by ``data``; True if ours is then there.
+
+    Read-delete-create is not atomic, so only one process may do it for one stale record: the one whose
+    conditional put of the record's break marker (``key.broken-<hash of raw>``) succeeds. It re-reads ``key``
+    while holding the marker and deletes it only if it still is ``raw`` (no other process deletes a record
+    while its marker is held, and the owner of ``raw`` is dead), then puts its own (conditionally: a newcomer
+    that saw the key absent may win, and then holds the lock). A marker left by a breaker that died is
+    itself stale and is broken the same way, one level deeper."""
+    if depth >= _MAX_DEPTH:
+        raise _busy(store, raw)
+    marker = f"{key}.broken-{hashlib.sha256(raw).hexdigest()[:16]}"
+    try:
+        _take(store, marker, data, depth + 1)
+    except OutputLocked:
+        raise OutputLocked(
+            f"{store.url}: another process is breaking the stale writer lock of {describe_holder(raw)}; "
+            "try again in a moment"
+        ) from None
+    try:
+        if _read(store, key) != raw:
+            return False  # another breaker replaced it before we held the marker: look again
+        if depth == 0:
+            print(
+                f"datakit: breaking the stale writer lock of {store.url} ({describe_holder(raw)}: not running)",
+                file=sys.stderr,
+            )
+        store.delete(key)
+        return store.create_exclusive(key, data)
+    finally:
+        store.delete(marker)
 
 
 def _stale_here(raw: bytes) -> bool:
@@ -137,15 +194,6 @@ def _stale_here(raw: bytes) -> bool:
         return False
 
 
-def _break(store: Store, raw: bytes) -> bool:
-    print(
-        f"datakit: breaking the stale writer lock of {store.url} ({describe_holder(raw)}: not running)",
-        file=sys.stderr,
-    )
-    store.delete(LOCK_NAME)
-    return True
-
-
 def break_lock(out: str | os.PathLike) -> str:
     """Remove an object-store writer lock left by a dead run; return what it named. Local locks are kernel
     locks that die with their process, so there is nothing to break (a live holder is reported)."""
@@ -153,8 +201,10 @@ def break_lock(out: str | os.PathLike) -> str:
         store = open_store(out)
         if not store.exists(LOCK_NAME):
             return f"{out}: no writer lock"
-        raw = store.read_bytes(LOCK_NAME)
-        store.delete(LOCK_NAME)
+        raw = _read(store, LOCK_NAME)
+        if raw is None:
+            return f"{out}: no writer lock"
+        _unlock(store, raw)
         return f"{out}: removed the writer lock of {describe_holder(raw)}"
     if not Path(out).is_dir():
         return f"{out}: no such output directory"
@@ -164,3 +214,21 @@ def break_lock(out: str | os.PathLike) -> str:
     except OutputLocked as exc:
         raise OutputLocked(f"{exc} (a local lock is held by a live process; it cannot be stale)") from None
     return f"{out}: not locked (local locks are released by the kernel when their holder exits)"
+
+
+def _unlock(store: Store, raw: bytes) -> None:
+    """Delete the record ``raw`` (a holder the user says is dead) under its break marker, so it cannot race a
+    process breaking it as stale, nor delete a lock that replaced it meanwhile."""
+    marker = f"{LOCK_NAME}.broken-{hashlib.sha256(raw).hexdigest()[:16]}"
+    unlocker = json.dumps(_holder_info("datakit unlock")).encode()
+    try:
+        _take(store, marker, unlocker, depth=1)
+    except OutputLocked:
+        raise OutputLocked(
+            f"{store.url}: another process is breaking the writer lock of {describe_holder(raw)} now"
+        ) from None
+    try:
+        if _read(store, LOCK_NAME) == raw:
+            store.delete(LOCK_NAME)
+    finally:
+        store.delete(marker)
