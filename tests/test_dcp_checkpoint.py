@@ -194,7 +194,9 @@ def test_pickled_entries_and_plain_data_are_refused(tmp_path: Path) -> None:
         dcp.save(
             {"model": {"w": torch.ones(2)}, "note": {"any": "object"}}, checkpoint_id=str(step), no_dist=True
         )
-    with pytest.raises(ckpt.UnsafeCheckpointError, match="step_00000001/.metadata: refused"):
+    with pytest.raises(
+        ckpt.UnsafeCheckpointError, match=r"step_00000001/.metadata: refused.*\['note.any'\] are pickled"
+    ):
         read_checkpoint(step)
     marker = tmp_path / "pwned"
     blob = pack({"step": 1, "rng": {"x": _Evil(os.system, f"touch {marker}")}})

@@ -62,6 +62,7 @@ def _allowed() -> dict[tuple[str, str], Any]:
             "MetadataIndex",
             "StorageMeta",
             "_MEM_FORMAT_ENCODING",
+            "BytesStorageMetadata",  # read, so that ``load_metadata`` can refuse it by name
         ):
             _ALLOWED[(_DCP_META, name)] = getattr(metadata, name)
         _ALLOWED[("torch.distributed.checkpoint.filesystem", "_StorageInfo")] = filesystem._StorageInfo

@@ -53,9 +53,9 @@ def newest_in(location: str | os.PathLike) -> Found | None:
     if not _is_url(loc):
         d = Path(loc)
         files = sorted(p for p in d.iterdir() if _FILE_STEP.match(p.name)) if d.is_dir() else []
-        if files:
-            last = d / "last.pt"
-            step = int(_FILE_STEP.match(files[-1].name).group(1))
+        last = d / "last.pt"
+        if files or last.exists():  # last.pt alone (its step files pruned or copied away) counts too
+            step = int(_FILE_STEP.match(files[-1].name).group(1)) if files else -1
             found.append(Found(step, file=last if last.exists() else files[-1]))
     dirs = StepDirs(loc)
     name = dirs.latest()
