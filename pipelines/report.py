@@ -10,14 +10,12 @@ import numpy as np
 
 
 def _loss_curve(run_dir: Path, out_png: Path) -> list[dict]:
+    from pointdit.train.log import read_log
     from pointdit.visualize import plot_curve, save_png
 
-    log = run_dir / "log.jsonl"
-    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
+    rows = [r for r in read_log(run_dir) if "loss" in r]
     if rows:
-        save_png(
-            out_png, plot_curve([r["step"] for r in rows], [r["loss"] for r in rows], "training loss (log10)")
-        )
+        save_png(out_png, plot_curve([r["step"] for r in rows], [r["loss"] for r in rows], "training loss"))
     return rows
 
 
@@ -40,6 +38,8 @@ def _fmt(v: float | None) -> str:
 
 
 def demo_report(out: Path, cfg: dict, seconds: float) -> str:
+    from pointdit.train.log import LossSummary
+
     out = Path(out)
     pics = out / "pictures"
     pics.mkdir(exist_ok=True)
@@ -66,14 +66,11 @@ def demo_report(out: Path, cfg: dict, seconds: float) -> str:
         "## Training",
         "",
     ]
-    if log_rows:
-        k = max(1, len(log_rows) // 10)
-        first = sum(r["loss"] for r in log_rows[:k]) / k
-        last = sum(r["loss"] for r in log_rows[-k:]) / k
+    summary = LossSummary.of(log_rows)  # the definition the demo's log line uses too
+    if summary:
         sps = np.median([r["samples_per_s"] for r in log_rows])
         lines += [
-            f"{log_rows[-1]['step']} steps; logged loss {first:.4f} (first {k} logs) -> {last:.4f} (last {k}); "
-            f"median {sps:.1f} samples/s on this CPU.",
+            f"{summary.steps} steps; {summary.text()}; median {sps:.1f} samples/s on this CPU.",
             "",
             "![loss curve](pictures/loss_curve.png)",
             "",

@@ -24,9 +24,9 @@ the scale stays unknown, so depth is in units of the normalised frame's mean dis
 Outputs per image, named after the file (``<parent>_<stem>`` where two inputs share a stem):
 ``<name>.ply`` (binary, float xyz + uchar rgb, OpenCV camera axes: x right, y down, z forward; one vertex per
 kept input pixel, in raster order), ``<name>_depth.png`` (turbo colours, near red, with a labelled colour
-bar), ``<name>.npz`` (``points`` H x W x 3 normalised, ``mask`` H x W kept pixels = the PLY's vertices,
-``camera_points``, ``depth``, ``intrinsics`` 3 x 3 in input pixels, ``shift``, ``focal``), and one
-``predictions.json`` listing them all.
+bar under a caption naming its unit, relative depth), ``<name>.npz`` (``points`` H x W x 3 normalised,
+``mask`` H x W kept pixels = the PLY's vertices, ``camera_points``, ``depth``, ``intrinsics`` 3 x 3 in input
+pixels, ``shift``, ``focal``), and one ``predictions.json`` listing them all.
 """
 
 from __future__ import annotations
@@ -276,9 +276,21 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([rec["x"], rec["y"], rec["z"]], -1), np.stack([rec["r"], rec["g"], rec["b"]], -1)
 
 
-def depth_with_colorbar(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Turbo-coloured depth (near red, far blue, dropped pixels black) with a labelled colour bar on the right."""
+# The unit of predict's depth: the model's points are up to an unknown scale (the normalised frame), so depth
+# is relative, in multiples of the scene's mean distance from the centroid (see the module docstring).
+RELATIVE_DEPTH = "relative depth (1 = the scene's mean distance; metric scale unknown)"
+
+
+def colorbar_caption(unit: str) -> str:
+    """The depth picture's caption: the colour bar's unit (``RELATIVE_DEPTH``, or ``m`` for metric depth)."""
+    return f"{unit}: near red, far blue" if " " in unit else f"depth in {unit}: near red, far blue"
+
+
+def depth_with_colorbar(depth: np.ndarray, mask: np.ndarray, unit: str = RELATIVE_DEPTH) -> np.ndarray:
+    """Turbo-coloured depth (near red, far blue, dropped pixels black) with a colour bar on the right, its
+    values labelled, under a caption naming the unit (``colorbar_caption``, wrapped to the picture's width)."""
     from datakit import colorize, put_text, text_size
+    from pointdit.visualize import text_bands
 
     h, w = depth.shape
     mask = mask & np.isfinite(depth)
@@ -297,7 +309,7 @@ def depth_with_colorbar(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
     for frac in (0.0, 0.5, 1.0):
         y = int(np.clip(frac * (h - 1) + text_h / 2, text_h, h - 2))
         put_text(canvas, f"{lo + frac * (hi - lo):.3g}", (w + 6 + bar_w, y), scale, thickness=1)
-    return canvas
+    return np.concatenate([text_bands(colorbar_caption(unit), canvas.shape[1]), canvas], 0)
 
 
 # --------------------------------------------------------------------------------------------------------------

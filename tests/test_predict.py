@@ -177,8 +177,9 @@ def test_sky_filter_ply_npz_and_depth_png(tmp_path, ckpt, monkeypatch):
     np.testing.assert_array_equal(xyz, cam[mask])
     np.testing.assert_array_equal(rgb, image[mask])
     depth_png = cv2.imread(str(tmp_path / "out" / "scene_depth.png"))
-    assert depth_png.shape[0] == h and depth_png.shape[1] > w  # the colour bar on the right
-    assert (depth_png[:h, :w][~mask] == 0).all()  # dropped pixels are black
+    top = depth_png.shape[0] - h  # the caption naming the unit, above the picture
+    assert top > 0 and depth_png.shape[1] > w  # the colour bar on the right
+    assert (depth_png[top:, :w][~mask] == 0).all()  # dropped pixels are black
     index = json.loads((tmp_path / "out" / "predictions.json").read_text())
     assert index["images"][0]["kept_pixels"] == int(mask.sum()) and index["max_norm"] == 2.9
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +46,43 @@ def truncate_log(path: Path, step: int) -> int:
     return dropped
 
 
+def read_log(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The rows of ``RUN/log.jsonl`` (none if there is no log); a torn line (a kill mid-write) is skipped."""
+    path = Path(run_dir) / "log.jsonl"
+    rows = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            continue
+    return rows
+
+
+@dataclass(frozen=True)
+class LossSummary:
+    """A run's loss at its start and its end, the one definition every report uses (the demo's log line, its
+    report, ``pointdit train``): the mean logged loss of the first and of the last tenth of the logged steps
+    (at least one), from ``RUN/log.jsonl``, which holds the whole run however often it was resumed."""
+
+    steps: int  # the last logged step
+    first: float
+    last: float
+    k: int  # logged steps averaged at each end
+
+    @classmethod
+    def of(cls, rows: list[dict[str, Any]]) -> LossSummary | None:
+        rows = [r for r in rows if "loss" in r and "step" in r]
+        if not rows:
+            return None
+        k = max(1, len(rows) // 10)
+        first = sum(float(r["loss"]) for r in rows[:k]) / k
+        last = sum(float(r["loss"]) for r in rows[-k:]) / k
+        return cls(int(rows[-1]["step"]), first, last, k)
+
+    def text(self) -> str:
+        return f"loss {self.first:.4f} -> {self.last:.4f} (mean of the first and last {self.k} logged steps)"
+
+
 class RunLog:
     """JSONL log + TensorBoard scalars + prediction pictures, on rank 0 only."""
 
@@ -72,10 +110,10 @@ class RunLog:
 
     def picture(self, step: int, image: torch.Tensor, norm, pred: torch.Tensor) -> Path:
         """Images, targets and the EMA's predictions (``TrainState.ema_sample``) of the first ``len(pred)``."""
-        from pointdit.visualize import prediction_grid, save_png
+        from pointdit.visualize import prediction_panel, save_png
 
-        n = pred.shape[0]
-        grid = prediction_grid(image[:n], norm.points[:n], pred, norm.weights[:n] >= 0.5)
+        n = pred.shape[0]  # targets and predictions in the normalised frame (mean distance 1): no metres
+        grid = prediction_panel(image[:n], norm.points[:n], pred, norm.weights[:n] >= 0.5, unit="normalised")
         path = save_png(self.pictures / f"step_{step:08d}.png", grid)
         if self.tb is not None:
             self.tb.add_image("train/predictions", grid, step, dataformats="HWC")
@@ -172,4 +210,4 @@ class TrainMonitor:
         return torch.stack(self.losses).float().cpu().tolist() if self.losses else []
 
 
-__all__ = ["RunLog", "TrainMonitor", "truncate_log"]
+__all__ = ["LossSummary", "RunLog", "TrainMonitor", "read_log", "truncate_log"]
