@@ -4,10 +4,50 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from datakit import FieldError, Rule
+from pointdit.model.configs import config_names
+
+# What each command's numeric options may be (argparse checks only their type): checked before any work, so a
+# bad value is one line naming the option, the value and what is allowed (``--resolution=-64: expected ...``).
+OPTION_RULES: dict[str, dict[str, Rule]] = {
+    "train": {"max_steps": Rule(ge=1)},
+    "eval": {
+        "resolution": Rule(ge=1),
+        "steps": Rule(ge=1),
+        "seeds": Rule(ge=0),
+        "limit": Rule(ge=1),
+        "batch_size": Rule(ge=1),
+        "max_norm": Rule(gt=0, finite=False),
+    },
+    "predict": {"steps": Rule(ge=1), "resolution": Rule(ge=1), "seed": Rule(ge=0)},
+    "bench": {"resolution": Rule(ge=1), "batch": Rule(ge=1), "steps": Rule(ge=1), "warmup": Rule(ge=0)},
+}
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """Refuse a numeric option outside ``OPTION_RULES`` (every element of a list option)."""
+    for name, rule in OPTION_RULES.get(args.command, {}).items():
+        value = getattr(args, name)
+        for v in value if isinstance(value, list) else [value]:
+            if v is not None and not rule.allows(v):
+                kind = "an integer" if isinstance(v, int) else "a number"
+                raise FieldError("--" + name.replace("_", "-"), v, f"{kind} {rule.bounds()}")
+
+
+def _checked(cmd: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        check_options(args)
+        return cmd(args)
+
+    return run
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from pointdit.train.config import load_config
+    from pointdit.train.config import RunSection, load_config
+    from pointdit.train.log import LossSummary, read_log
     from pointdit.train.trainer import train
 
     overrides = list(args.set or [])
@@ -17,19 +57,23 @@ def _cmd_train(args: argparse.Namespace) -> int:
         overrides.append(f"run.out={args.out}")
     if args.max_steps is not None:
         overrides.append(f"run.max_steps={args.max_steps}")
-    cfg = load_config(args.config, overrides)
+    config = args.config
+    if args.resume and config is None and not args.set:  # the run's own config, as it was saved
+        config = Path(args.out or RunSection().out) / "config.yaml"
+        if not config.is_file():
+            raise FileNotFoundError(
+                f"--resume without --config: no run config {config} (pass --out RUN of an earlier run, "
+                "or --config with the run's recipe)"
+            )
+    cfg = load_config(config, overrides)
     if not cfg.data.source:
         raise ValueError(
             "no training data: pass --source MIXTURE_OR_MANIFEST or set data.source in the config"
         )
     result = train(cfg, resume=args.resume)
-    if result.losses:
-        k = max(1, len(result.losses) // 10)
-        first, last = sum(result.losses[:k]) / k, sum(result.losses[-k:]) / k
-        print(
-            f"train: {result.step} steps; loss {first:.4f} (first {k}) -> {last:.4f} (last {k}); "
-            f"skipped samples {result.skipped}; run dir {result.run_dir}"
-        )
+    summary = LossSummary.of(read_log(result.run_dir))  # the whole run's log, resumes included
+    loss = f"{summary.text()}; " if summary else ""
+    print(f"train: {result.step} steps; {loss}skipped samples {result.skipped}; run dir {result.run_dir}")
     return 0
 
 
@@ -86,7 +130,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from pointdit.bench import run_bench
 
     result = run_bench(
-        args.config,
+        args.model,
         args.resolution,
         args.batch,
         args.steps,
@@ -119,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-steps", type=int, default=None)
     t.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.pt")
     t.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="config override")
-    t.set_defaults(func=_cmd_train)
+    t.set_defaults(func=_checked(_cmd_train))
 
     e = sub.add_parser("eval", help="evaluate a checkpoint on benchmark shards")
     e.add_argument("--checkpoint", required=True)
@@ -133,7 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--limit", type=int, default=None, help="first N samples per benchmark")
     e.add_argument("--batch-size", type=int, default=4)
     e.add_argument("--device", default="auto")
-    e.add_argument("--no-ema", action="store_true", help="use the raw weights instead of EMA 0.9999")
+    e.add_argument(
+        "--no-ema",
+        action="store_true",
+        help="use the raw weights instead of EMA-1 (the average with decay optim.ema_decays[0] of the "
+        "checkpoint's config)",
+    )
     e.add_argument(
         "--encoder-weights", default=None, help="local DINOv3 directory (default: the checkpoint's)"
     )
@@ -152,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
         "default: none, every GT-valid pixel is scored (MoGe's protocol)",
     )
     e.add_argument("--quiet", action="store_true")
-    e.set_defaults(func=_cmd_eval)
+    e.set_defaults(func=_checked(_cmd_eval))
 
     pr = sub.add_parser("predict", help="image(s) -> point clouds, depth pictures and .npz")
     pr.add_argument("inputs", nargs="+", help="image files or folders")
@@ -167,10 +216,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument(
         "--encoder-weights", default=None, help="local DINOv3 directory (default: the checkpoint's)"
     )
-    pr.set_defaults(func=_cmd_predict)
+    pr.set_defaults(func=_checked(_cmd_predict))
 
-    b = sub.add_parser("bench", help="forward+backward samples/s, peak memory, achieved TFLOP/s")
-    b.add_argument("--config", default="tiny")
+    b = sub.add_parser(
+        "bench", help="the trainer's step (forward, backward, AdamW, EMAs): samples/s, peak memory, TFLOP/s"
+    )
+    b.add_argument("--model", default="tiny", choices=config_names(), help="model configuration")
     b.add_argument("--resolution", type=int, default=None)
     b.add_argument("--batch", type=int, default=8)
     b.add_argument("--steps", type=int, default=5)
@@ -178,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--device", default="auto")
     b.add_argument("--precision", default="bf16", choices=["bf16", "fp32"])
     b.add_argument("--compile", action="store_true")
-    b.set_defaults(func=_cmd_bench)
+    b.set_defaults(func=_checked(_cmd_bench))
     x = sub.add_parser(
         "export-checkpoint", help="consolidate a checkpoint (a DCP step dir or a run) into one .pt file"
     )

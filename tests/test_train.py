@@ -67,6 +67,10 @@ def test_exact_resume_matches_uninterrupted(shards: Path, tmp_path: Path) -> Non
         _same(a[key], b[key])
     _same(a["optimizer"]["state"], b["optimizer"]["state"])
     assert a["loader"] == b["loader"]
+    _same(a["rng"], b["rng"])  # the global RNGs too (a re-created DataLoader iterator once drew from torch's)
+    # the whole checkpoint: every key, the config up to the run's own folder
+    assert a["config"]["run"].pop("out") != b["config"]["run"].pop("out")
+    _same(a, b)
     assert full.losses[3:] == resumed.losses  # the second half saw the same batches and noise
     assert len(ckpt.list_checkpoints(tmp_path / "full")) == 2  # steps 3 and 6
 

@@ -45,6 +45,27 @@ FLOW_RULES: dict[type, dict[str, Rule]] = {
 }
 AUGMENT_PRESETS = PRESETS  # the names are defined once, beside the presets (datakit.load.augment)
 
+# The fields a resumed run may change (``pointdit train --resume``): they bound, place or report the run and
+# never change what a step computes (the stream's batches do not depend on the loader's worker count; DDP and
+# FSDP compute the same step and read each other's checkpoints). Any other difference between
+# ``RUN/config.yaml`` and the resuming command is refused (``resume_changes``).
+RESUME_SAFE: frozenset[str] = frozenset(
+    {
+        "run.max_steps",
+        "run.checkpoint_every",
+        "run.keep_checkpoints",
+        "run.out",
+        "run.parallel",
+        "run.checkpoint_format",  # a resume reads either format (pointdit.train.saving)
+        "run.async_checkpoint",
+        "log.every",
+        "log.image_every",
+        "log.tensorboard",
+        "log.progress",
+        "data.num_workers",
+    }
+)
+
 
 @dataclass
 class ModelSection:
@@ -160,6 +181,61 @@ class TrainConfig:
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(yaml.safe_dump(_plain(self.to_dict()), sort_keys=False))
+
+
+@dataclass(frozen=True)
+class FieldChange:
+    name: str  # dotted: section.field (model.overrides.key for an override)
+    saved: Any  # the run's value (RUN/config.yaml); MISSING_FIELD where it had none
+    now: Any  # the resuming command's value
+
+    def __str__(self) -> str:
+        return f"{self.name}: run {_shown(self.saved)}, now {_shown(self.now)}"
+
+
+MISSING_FIELD = "<unset>"
+
+
+def _shown(v: Any) -> str:
+    return v if v is MISSING_FIELD else repr(_plain(v))
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):  # an empty mapping (no overrides) adds no field
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = _plain(v)
+    return out
+
+
+def resume_changes(saved: TrainConfig, now: TrainConfig) -> tuple[list[FieldChange], list[FieldChange]]:
+    """The fields in which ``now`` (a resuming command's config) differs from ``saved`` (the run's): those
+    ``RESUME_SAFE`` allows, then those it does not, each in field order."""
+    a, b = _flat(saved.to_dict()), _flat(now.to_dict())
+    changes = [
+        FieldChange(k, a.get(k, MISSING_FIELD), b.get(k, MISSING_FIELD))
+        for k in dict.fromkeys([*a, *b])
+        if a.get(k, MISSING_FIELD) != b.get(k, MISSING_FIELD)
+    ]
+    safe = [c for c in changes if c.name in RESUME_SAFE]
+    return safe, [c for c in changes if c.name not in RESUME_SAFE]
+
+
+def check_resume(saved: TrainConfig, now: TrainConfig, where: str | Path) -> list[FieldChange]:
+    """Refuse (one line) a resume whose config differs from the run's in a field outside ``RESUME_SAFE``;
+    return the safe changes, which the resumed run applies."""
+    safe, refused = resume_changes(saved, now)
+    if refused:
+        raise ValueError(
+            f"--resume: this command's config differs from the run's ({where}) in "
+            + "; ".join(map(str, refused))
+            + ": a resumed run keeps its config (only "
+            + ", ".join(sorted(RESUME_SAFE))
+            + " may change); drop the differing --config/--set values, or train into a new --out"
+        )
+    return safe
 
 
 def _plain(obj: Any) -> Any:

@@ -29,10 +29,10 @@ from datakit import torch_seed
 from pointdit.model.configs import get_config
 from pointdit.model.flow import FlowConfig, camera_in_normalized_frame, training_loss
 from pointdit.model.network import PointDiT, build_model, flops_breakdown
-from pointdit.model.normalize import normalize_points
+from pointdit.model.normalize import NormalizedPoints, normalize_points
 from pointdit.train import checkpoint as ckpt
 from pointdit.train.batch import to_device
-from pointdit.train.config import TrainConfig
+from pointdit.train.config import TrainConfig, check_resume, load_config
 from pointdit.train.distributed import (
     DistInfo,
     all_reduce_sum_int,
@@ -95,6 +95,50 @@ def learning_rate(cfg: TrainConfig, step: int, steps_per_epoch: int) -> float:
     peak = cfg.optim.blr * cfg.data.global_batch / 256.0
     warm = cfg.optim.warmup_epochs * steps_per_epoch
     return peak * min(1.0, step / warm) if warm > 0 else peak
+
+
+@dataclass
+class StepParts:
+    """What one training step touches: the (wrapped) loss module, the optimizer, the trainable parameters in
+    its order, the averages, and the settings the loop fixes once (``train_step``)."""
+
+    forward: nn.Module  # FlowLoss, maybe under DDP / FSDP / torch.compile
+    optimizer: OptimizerPart
+    params: list[torch.Tensor]
+    emas: tuple[EMA, ...]
+    flow: FlowConfig
+    seed: int
+    device: torch.device
+    use_bf16: bool = False
+    clip: float = float("inf")
+
+
+@dataclass
+class StepOutput:
+    terms: dict[str, torch.Tensor]  # the loss terms, still on the device
+    grad_norm: torch.Tensor  # before clipping (FSDP: a partial DTensor, made whole at log steps)
+    image: torch.Tensor  # the batch's images on the device, float32 in [0, 1]
+    norm: NormalizedPoints  # the normalised targets and loss weights
+
+
+def train_step(parts: StepParts, batch: dict, step: int, lr: float) -> StepOutput:
+    """One optimisation step on a loader batch (the loop's body; ``pointdit bench`` times this same function):
+    to the device, normalise, per-sample t and noise, forward and backward, clip, AdamW, both EMAs."""
+    on = to_device(batch, parts.device)  # uint8 image / float16 points, widened on the device
+    norm = normalize_points(on["points"], on["valid"], on["sky"])
+    shape = tuple(norm.points.shape[1:])
+    t, eps = draw_time_and_noise(list(batch["id"]), shape, parts.seed, step, parts.flow, parts.device)
+    parts.optimizer.set_lr(lr)
+    with torch.autocast(device_type=parts.device.type, dtype=torch.bfloat16, enabled=parts.use_bf16):
+        camera = camera_in_normalized_frame(norm.centroid, norm.scale)  # L_rel's origin (flow.rel_origin)
+        loss, terms = parts.forward(on["image"], norm.points, norm.weights, t, eps, camera)
+    parts.optimizer.zero_grad()
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(parts.params, parts.clip)
+    parts.optimizer.step()
+    for ema in parts.emas:
+        ema.update(parts.params)
+    return StepOutput(terms, grad_norm, on["image"], norm)
 
 
 @dataclass
@@ -224,7 +268,9 @@ def cpu_threads(device: torch.device, current: int) -> int:
 
 def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
     device, run_dir = info.device, _check_run_dir(cfg)
-    _seed_globals(cfg.run.seed, device)
+    if resume:
+        _check_resume_config(cfg, run_dir, info)  # before anything is built or written
+    seed_globals(cfg.run.seed, device)
     state, forward = build_state(cfg, info, resume)
     steps_per_epoch = state.stream.steps_per_epoch
     total_steps = cfg.run.max_steps or int(cfg.optim.epochs * steps_per_epoch)
@@ -238,29 +284,22 @@ def _train(cfg: TrainConfig, info: DistInfo, resume: bool) -> TrainResult:
     clip = cfg.optim.grad_clip or float("inf")
     flops = flops_breakdown(state.model.model.config, cfg.model.resolution)["train"]
     monitor = TrainMonitor(cfg, info, run_dir, state.step, total_steps, steps_per_epoch, flops, state.fsdp)
+    emas = (state.ema1, state.ema2)
+    parts = StepParts(
+        forward, state.optimizer, state.params, emas, cfg.flow, cfg.run.seed, device, use_bf16, clip
+    )
     batches = iter(_loader(cfg, state, device))
     state.model.model.train()
     while state.step < total_steps:
         batch = next(batches)
         state.stream.observe(batch)  # position and per-worker skip counts, for the log and the checkpoint
-        on = to_device(batch, device)  # uint8 image / float16 points across the loader, widened on the device
-        norm = normalize_points(on["points"], on["valid"], on["sky"])
-        shape = tuple(norm.points.shape[1:])
-        t, eps = draw_time_and_noise(list(batch["id"]), shape, cfg.run.seed, state.step, cfg.flow, device)
-        lr = state.optimizer.set_lr(learning_rate(cfg, state.step, steps_per_epoch))
-        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_bf16):
-            camera = camera_in_normalized_frame(norm.centroid, norm.scale)  # L_rel's origin (flow.rel_origin)
-            loss, terms = forward(on["image"], norm.points, norm.weights, t, eps, camera)
-        state.optimizer.zero_grad()
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(state.params, clip)  # FSDP: a DTensor, read at log steps
-        state.optimizer.step()
-        state.ema1.update(state.params)
-        state.ema2.update(state.params)
+        lr = learning_rate(cfg, state.step, steps_per_epoch)
+        out = train_step(parts, batch, state.step, lr)
         state.step += 1
-        monitor.after_step(state.step, terms, lr, grad_norm, on["image"].shape[0], state.stream.skipped)
+        image = out.image
+        monitor.after_step(state.step, out.terms, lr, out.grad_norm, image.shape[0], state.stream.skipped)
         if monitor.picture_due(state.step):
-            monitor.picture(state.step, on["image"], norm, state.ema_sample(on["image"]))
+            monitor.picture(state.step, image, out.norm, state.ema_sample(image))
         if state.step % cfg.run.checkpoint_every == 0 or state.step == total_steps:
             saver.save()
     saver.close()  # an asynchronous save still in flight is finished and committed
@@ -275,7 +314,7 @@ def _check_run_dir(cfg: TrainConfig) -> Path:
     return run_dir
 
 
-def _seed_globals(seed: int, device: torch.device) -> None:
+def seed_globals(seed: int, device: torch.device) -> None:
     """The global RNGs (the model's initial weights); per-sample draws never use them (``datakit.seeding``)."""
     if device.type == "cpu":
         # Adam drives tiny updates into denormal floats, which x86 CPUs process ~100x slower: flush them.
@@ -296,6 +335,18 @@ def _open_run_dir(run_dir: Path, cfg: TrainConfig, info: DistInfo) -> None:
         print(f"removed {len(stale)} temporary checkpoint file(s) left by killed saves ({mb:.1f} MiB)")
 
 
+def _check_resume_config(cfg: TrainConfig, run_dir: Path, info: DistInfo) -> None:
+    """A resumed run keeps its config: ``RUN/config.yaml`` (written at the run's start) against this command's,
+    refused on any difference outside ``RESUME_SAFE`` (``check_resume``); the safe changes are applied (the
+    config saved next holds them) and said. No RUN/config.yaml: a first run, nothing to keep."""
+    saved_path = run_dir / "config.yaml"
+    if not saved_path.is_file():
+        return
+    safe = check_resume(load_config(saved_path), cfg, saved_path)
+    if safe and info.is_main:
+        print("resume: applying " + "; ".join(f"{c.name} {c.saved!r} -> {c.now!r}" for c in safe))
+
+
 def _report_resume(found: Path | None, step: int, run_dir: Path, info: DistInfo) -> None:
     if info.is_main:
         print(
@@ -306,6 +357,10 @@ def _report_resume(found: Path | None, step: int, run_dir: Path, info: DistInfo)
 
 
 def _loader(cfg: TrainConfig, state: TrainState, device: torch.device) -> torch.utils.data.DataLoader:
+    """The DataLoader over the stream, with a generator of its own: each ``iter()`` draws its workers' base seed
+    from it, and from the global generator without one, which a resumed run (restored global RNG, then a new
+    iterator) would then be one draw ahead of an uninterrupted run in every later checkpoint. The stream's own
+    randomness never uses that seed (``datakit.seeding``)."""
     return torch.utils.data.DataLoader(
         state.stream,
         batch_size=None,
@@ -313,4 +368,5 @@ def _loader(cfg: TrainConfig, state: TrainState, device: torch.device) -> torch.
         persistent_workers=False,
         pin_memory=device.type == "cuda",
         prefetch_factor=4 if cfg.data.num_workers else None,
+        generator=torch.Generator().manual_seed(torch_seed(cfg.run.seed, "loader-base-seed")),
     )
