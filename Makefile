@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# make demo QUICK=1: the same journey on fewer, smaller scenes (a few minutes); Ctrl-C stops it with one line
+# and exit 130, and running it again continues (finished stages reused, training from its last checkpoint)
 demo: $(STAMP)
-	$(BIN)/python -m pipelines.demo
+	$(BIN)/python -m pipelines.demo $(if $(QUICK),--quick)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"

@@ -6,7 +6,11 @@ trivial fronto-parallel-plane baseline, aligned the same way) -> ``pointdit pred
 ``demo-out/report.md`` with the pictures and the metric table.
 
 Every stage prints what it did and leaves a ``.done`` stamp holding its settings, so a rerun reuses finished
-stages (delete ``demo-out/`` or pass ``--fresh`` to start over). ``--quick`` shrinks everything (for tests).
+stages (delete ``demo-out/`` or pass ``--fresh`` to start over). Training checkpoints every 200 steps and a
+rerun of an interrupted run resumes from its last checkpoint (``pointdit train --resume``: the same
+weights, EMAs, optimizer, loader position and RNG as if it had not stopped). Ctrl-C stops it with one line
+and exit code 130. ``--quick`` (``make demo QUICK=1``) is the same journey in a few minutes on fewer, smaller
+scenes; ``--smoke`` shrinks everything to seconds (for tests).
 """
 
 from __future__ import annotations
@@ -38,10 +42,28 @@ class DemoConfig:
     workers: int = 2
     eval_steps: tuple[int, ...] = (1, 4)
     seed: int = 0
+    checkpoint_every: int = (
+        200  # an interrupted run loses at most this many steps (not part of a stage's key)
+    )
 
     @classmethod
     def quick(cls, out: str) -> DemoConfig:
-        return cls(out=out, n_train=24, n_eval=6, render_size=48, resolution=32, train_steps=6, batch=4)
+        """Every stage on fewer, smaller scenes: a few minutes on 2 cores."""
+        return cls(out=out, n_train=200, n_eval=16, render_size=64, resolution=64, train_steps=800)
+
+    @classmethod
+    def smoke(cls, out: str) -> DemoConfig:
+        """Seconds: checks the plumbing (tests), not the learning."""
+        return cls(
+            out=out,
+            n_train=24,
+            n_eval=6,
+            render_size=48,
+            resolution=32,
+            train_steps=6,
+            batch=4,
+            checkpoint_every=2,
+        )
 
 
 class Stage:
@@ -144,9 +166,13 @@ def run(cfg: DemoConfig) -> Path:
     st = Stage(out, "train", train_settings)
     if not st.done():
         from pointdit.train.config import load_config
+        from pointdit.train.log import LossSummary, read_log
         from pointdit.train.trainer import train
 
-        shutil.rmtree(run_dir, ignore_errors=True)
+        resume = _resumable(run_dir, out / ".train.started", st.key)
+        if not resume:
+            shutil.rmtree(run_dir, ignore_errors=True)
+        (out / ".train.started").write_text(st.key)  # the run in run/ has these settings
         overrides = [
             f"data.source={mixture}",
             f"run.out={run_dir}",
@@ -155,17 +181,18 @@ def run(cfg: DemoConfig) -> Path:
             f"data.global_batch={cfg.batch}",
             f"run.seed={cfg.seed}",
             f"log.image_every={max(1, cfg.train_steps // 3)}",
-            f"run.checkpoint_every={max(1, cfg.train_steps // 2)}",
+            f"run.checkpoint_every={cfg.checkpoint_every}",
+            f"log.progress={str(sys.stderr.isatty()).lower()}",  # a bar for a person, none in a log file
         ]
         _say(
-            "train", "pointdit train --config configs/tiny.yaml " + " ".join(f"--set {o}" for o in overrides)
-        )
-        result = train(load_config(ROOT / "configs" / "tiny.yaml", overrides))
-        k = max(1, len(result.losses) // 10)
-        _say(
             "train",
-            f"{result.step} steps, loss {sum(result.losses[:k]) / k:.4f} -> {sum(result.losses[-k:]) / k:.4f}",
+            "pointdit train --config configs/tiny.yaml "
+            + " ".join(f"--set {o}" for o in overrides)
+            + (" --resume" if resume else ""),
         )
+        result = train(load_config(ROOT / "configs" / "tiny.yaml", overrides), resume=resume)
+        summary = LossSummary.of(read_log(run_dir))
+        _say("train", f"{result.step} steps, {summary.text() if summary else 'no loss logged'}")
         st.finish()
     checkpoint = run_dir / "checkpoints" / "last.pt"
 
@@ -213,6 +240,25 @@ def run(cfg: DemoConfig) -> Path:
     return report_path
 
 
+def _resumable(run_dir: Path, started: Path, key: str) -> bool:
+    """Whether ``run_dir`` holds a checkpoint of an interrupted training with these settings (``key``)."""
+    from pointdit.train.checkpoint import latest_checkpoint
+
+    same = started.exists() and started.read_text() == key
+    return same and latest_checkpoint(run_dir) is not None
+
+
+def _interrupted(exc: BaseException | None) -> bool:
+    """Ctrl-C, or an error raised while Ctrl-C unwound (a checkpoint's zip writer, interrupted mid-file, fails
+    in its clean-up and replaces the KeyboardInterrupt with a RuntimeError that has it as its context)."""
+    seen = 0
+    while exc is not None and seen < 20:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
+
+
 def write_report(cfg: DemoConfig, out: Path, seconds: float) -> Path:
     from pipelines.report import demo_report
 
@@ -226,15 +272,47 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="demo-out")
     ap.add_argument("--fresh", action="store_true", help="delete the output folder first")
-    ap.add_argument("--quick", action="store_true", help="a tiny run (seconds) to check the plumbing")
-    ap.add_argument("--train-steps", type=int, default=None)
+    size = ap.add_mutually_exclusive_group()
+    size.add_argument(
+        "--quick",
+        action="store_true",
+        help="every stage on fewer, smaller scenes: a few minutes (make demo QUICK=1)",
+    )
+    size.add_argument("--smoke", action="store_true", help="seconds: checks the plumbing, not the learning")
+    ap.add_argument("--train-steps", type=int, default=None, help="training steps (default: the mode's)")
+    ap.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=None,
+        help="steps between training checkpoints, where a rerun after Ctrl-C resumes (default: 200; --smoke: 2)",
+    )
     args = ap.parse_args(argv)
-    cfg = DemoConfig.quick(args.out) if args.quick else DemoConfig(out=args.out)
+    for name in ("train_steps", "checkpoint_every"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            print(f"demo: --{name.replace('_', '-')}={value}: expected an integer >= 1", file=sys.stderr)
+            return 2
+    make = DemoConfig.quick if args.quick else DemoConfig.smoke if args.smoke else DemoConfig
+    cfg = make(out=args.out)
     if args.train_steps is not None:
         cfg.train_steps = args.train_steps
+    if args.checkpoint_every is not None:
+        cfg.checkpoint_every = args.checkpoint_every
     if args.fresh:
         shutil.rmtree(cfg.out, ignore_errors=True)
-    run(cfg)
+    try:
+        run(cfg)
+    except BaseException as exc:
+        if not _interrupted(exc):
+            raise
+        lead = "\n" if sys.stderr.isatty() else ""  # past the ^C the terminal echoed
+        print(
+            f"{lead}demo: interrupted; run the same command again to continue (finished stages are reused, "
+            f"training resumes from its last checkpoint in {Path(cfg.out) / 'run' / 'checkpoints'})",
+            file=sys.stderr,
+            flush=True,
+        )
+        return 130
     return 0
 
 
