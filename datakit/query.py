@@ -9,6 +9,7 @@ handed to DuckDB as Arrow tables, and DuckDB itself is shut off from files and t
 Tables (one row per sample, failure or exclusion, over every dataset under the root, a union by column name):
 
 * ``manifest`` -- ``manifest.parquet`` (its own ``dataset`` column names the converter);
+  every table also has ``folder``, the converted dataset's folder (the name ``datakit mix`` uses);
 * ``failures`` -- ``failures.parquet``, plus ``dataset``;
 * ``excluded`` -- ``excluded.parquet``, plus ``dataset``.
 
@@ -79,7 +80,7 @@ def load_tables(root: str) -> dict[str, Any]:
         manifest = _read_table(store, _key(prefix, MANIFEST_FILE))
         folder = prefix.rsplit("/", 1)[-1] or store.url.rstrip("/").rsplit("/", 1)[-1]
         name = (manifest.schema.metadata or {}).get(b"dataset", folder.encode()).decode()
-        parts["manifest"].append(manifest)
+        parts["manifest"].append(_with_folder(manifest, folder))
         for view in ("failures", "excluded"):
             key = _key(prefix, TABLES[view])
             if not store.exists(key):
@@ -87,8 +88,18 @@ def load_tables(root: str) -> dict[str, Any]:
             table = _read_table(store, key)
             if "dataset" not in table.column_names:
                 table = table.append_column("dataset", pa.array([name] * table.num_rows, pa.string()))
-            parts[view].append(table)
+            parts[view].append(_with_folder(table, folder))
     return {v: pa.concat_tables(p, promote_options="permissive") for v, p in parts.items() if p}
+
+
+def _with_folder(table: Any, folder: str) -> Any:
+    """``folder``: the converted dataset's folder name, the name ``datakit mix`` and ``pointdit eval`` use (two
+    conversions of one converter, e.g. ``procedural`` and ``procedural_eval``, share ``dataset``)."""
+    import pyarrow as pa
+
+    if "folder" in table.column_names:
+        return table
+    return table.append_column("folder", pa.array([folder] * table.num_rows, pa.string()))
 
 
 def run_query(sql: str, root: str = ".") -> Any:

@@ -81,7 +81,11 @@ def test_the_marker_parser_sees_unmarked_and_covered_blocks() -> None:
     )
     a, b = readme_blocks(text)
     assert a.marker is None and a.commands == ("make a",)
-    assert b.marker == "covered" and b.covered_by == ("tests/test_x.py", "test_y") and b.commands == ("run b --c",)
+    assert (
+        b.marker == "covered"
+        and b.covered_by == ("tests/test_x.py", "test_y")
+        and b.commands == ("run b --c",)
+    )
 
 
 def _scratch_checkout(tmp: Path) -> Path:
@@ -92,7 +96,9 @@ def _scratch_checkout(tmp: Path) -> Path:
 
 def _run(cmd: str, cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
     out = subprocess.run(["bash", "-c", cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, f"README command failed ({out.returncode}): {cmd}\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    assert out.returncode == 0, (
+        f"README command failed ({out.returncode}): {cmd}\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    )
     return out
 
 
@@ -121,7 +127,9 @@ def test_readme_commands_run_as_written(tmp_path: Path, s3_server) -> None:
     manifest = pq.read_table(tour / "shards" / "procedural" / "manifest.parquet")
     assert manifest.num_rows == 24
     query = next(out for cmd, out in outputs.items() if "datakit query" in cmd)
-    assert "procedural" in query and "24" in query
+    assert re.search(r"^procedural\s+24\s", query, re.M) and re.search(
+        r"^procedural_eval\s+4\s", query, re.M
+    ), query
     ckpts = sorted(p.name for p in (tour / "run" / "checkpoints").iterdir())
     assert "step_00000020.pt" in ckpts, ckpts
     assert list((tour / "predictions").rglob("*.ply")), "predict wrote no point cloud"
