@@ -1,7 +1,8 @@
 """Load: from manifests and mixtures to training batches -- the streaming loader and what it needs.
 
 Owns ``stream`` (``PointMapStream`` and its DataLoader), ``batching`` (a batch of the loader's contract),
-``row_index`` (a manifest's or mixture's loader columns as compact arrays), ``cached_shards`` (the reader
+``row_index`` (a manifest's or mixture's loader columns as compact arrays, held in ``shared_arrays``: one
+read-only mapping that DataLoader workers share), ``cached_shards`` (the reader
 through a node-local shard cache), ``sequence`` (position -> row,
 a pure function), ``prefetch`` (read-ahead), ``augment`` (the paper's augmentations), ``mixture`` (mixture
 specs and parquets) and ``samples`` (a manifest's samples read back one by one).

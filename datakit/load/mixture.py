@@ -35,7 +35,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from datakit.fields import FieldError, Rule, check_value
@@ -374,6 +373,8 @@ def epoch_size_of(path: str | Path) -> int:
 
 def summarize_mixture(path: str | Path) -> str:
     """Per dataset: samples, weight, per-sample probability, expected draws per epoch, converted vs paper count."""
+    import pyarrow.compute as pc  # here, not at the top: loading a mixture's index needs no compute kernels
+
     path = str(path)
     table = read_table_at(path, columns=["component", "weight", "prob"])
     meta = mixture_metadata(path)
