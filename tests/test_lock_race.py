@@ -37,7 +37,9 @@ url, folder, rounds, hold = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3]), fl
 store = open_store(url)
 store.exists("warm-up")  # the connection is made before the first round
 (folder / f"ready-{os.getpid()}").write_text("")
+import faulthandler
 for r in range(rounds):
+    faulthandler.dump_traceback_later(20, exit=True)  # a racer stuck in a round says where, on stderr
     go = folder / f"go-{r}"
     while not go.exists():
         time.sleep(0.002)
@@ -79,10 +81,10 @@ def test_three_racers_never_hold_the_s3_lock_together(s3_env, tmp_path: Path, ro
         subprocess.Popen(
             [sys.executable, "-c", WORKER, url, str(tmp_path), str(rounds), str(HOLD_S)],
             stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+            stderr=(tmp_path / f"stderr-{i}").open("wb"),
             cwd=Path(__file__).resolve().parents[1],
         )
-        for _ in range(RACERS)
+        for i in range(RACERS)
     ]
     records: list[dict] = []
     try:
@@ -92,9 +94,14 @@ def test_three_racers_never_hold_the_s3_lock_together(s3_env, tmp_path: Path, ro
             if stale:  # what a conversion killed with kill -9 on this host leaves behind
                 dead = {"pid": _dead_pid(), "host": socket.gethostname(), "started": f"round {r}", "token": r}
                 store.write_bytes(LOCK_NAME, json.dumps(dead).encode())
-            (tmp_path / f"go-{r}").write_text(repr(time.time() + LEAD_S))
+            (tmp_path / "go.part").write_text(repr(time.time() + LEAD_S))
+            (tmp_path / "go.part").rename(tmp_path / f"go-{r}")  # whole, never read half-written
             pattern = f"done-{r}-*.json"
-            _wait(lambda p=pattern: len(list(tmp_path.glob(p))) == RACERS, f"round {r}")
+            _wait(
+                lambda p=pattern: len(list(tmp_path.glob(p))) == RACERS,
+                f"round {r}: "
+                + " | ".join((tmp_path / f"stderr-{i}").read_text()[-3000:] for i in range(RACERS)),
+            )
             got = [json.loads(p.read_text()) for p in sorted(tmp_path.glob(pattern))]
             holders = [g for g in got if "acquired" in g]
             assert holders, f"round {r} ({'stale' if stale else 'clean'}): nobody got the lock: {got}"
@@ -107,7 +114,7 @@ def test_three_racers_never_hold_the_s3_lock_together(s3_env, tmp_path: Path, ro
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-    errors = [p.stderr.read().decode() for p in procs]
+    errors = [(tmp_path / f"stderr-{i}").read_text() for i in range(RACERS)]
     assert all(p.returncode == 0 for p in procs), errors
     spans = sorted((g["acquired"], g["released"], g["pid"], g["round"]) for g in records)
     for (_, end, pa, ra), (start, _, pb, rb) in zip(spans, spans[1:]):
