@@ -32,9 +32,9 @@ from tests.test_ray_cluster import WORKER_NODE, _free_port, _port_open, _wait_no
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 TRAIN = [
-    "--config", str(ROOT / "configs" / "tiny.yaml"), "--max-steps", "8",
+    "--config", str(ROOT / "configs" / "tiny.yaml"), "--max-steps", "16",
     "--set", "model.resolution=32", "--set", "data.global_batch=4", "--set", "run.checkpoint_every=2",
-    "--set", "log.image_every=0",
+    "--set", "log.image_every=0", "--set", "log.every=1",
 ]  # fmt: skip
 
 
@@ -56,6 +56,31 @@ def _torchrun(nproc: int, args: list[str], env: dict, **kw) -> subprocess.Popen:
         env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         start_new_session=True, **kw,
     )  # fmt: skip
+
+
+def _kill_9_job(job: subprocess.Popen) -> None:
+    """SIGKILL the launcher and every process under it at once, as a node failure would (the ranks must die
+    too: ranks orphaned by a killed torchrun go on training over gloo)."""
+    from datakit.convert.ray_local import _descendants
+
+    victims = [job.pid] + [pid for pid, _ in _descendants(job.pid)]
+    for pid in victims:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    job.wait(timeout=30)
+    deadline = time.time() + 30
+    while any(Path(f"/proc/{pid}").exists() and "Z" not in _state(pid) for pid in victims):
+        assert time.time() < deadline, "the job's processes did not die"
+        time.sleep(0.1)
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "Z"
 
 
 @pytest.mark.slow
@@ -139,33 +164,31 @@ def test_cluster_to_s3_to_torchrun_kill_resume_eval_predict(tmp_path: Path, s3_s
     while not ckpt4.exists():
         assert job.poll() is None, f"the job ended before step 4:\n{job.stdout.read()[-4000:]}"
         assert time.time() < deadline, "no step-4 checkpoint in time"
-        time.sleep(0.2)
-    time.sleep(0.5)  # the job goes on towards step 5 or 6
-    os.killpg(job.pid, signal.SIGKILL)
-    job.wait(timeout=30)
+        time.sleep(0.02)
+    _kill_9_job(job)
     killed_at = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["step"]
-    assert killed_at in (4, 6), killed_at  # the last complete checkpoint the killed job wrote
+    assert 4 <= killed_at < 16, killed_at  # the last complete checkpoint the killed job wrote
 
     # 4. resume on ONE rank, as the README says: the run's saved config, same global batch
     twin = tmp_path / "twin"
     subprocess.run(["cp", "-r", str(run), str(twin)], check=True)
-    _run([str(BIN / "pointdit"), "train", "--out", str(run), "--max-steps", "8", "--resume"], env)
-    final = run / "checkpoints" / "step_00000008.pt"
+    _run([str(BIN / "pointdit"), "train", "--out", str(run), "--max-steps", "16", "--resume"], env)
+    final = run / "checkpoints" / "step_00000016.pt"
     state = torch.load(final, map_location="cpu", weights_only=True)
-    assert state["step"] == 8
+    assert state["step"] == 16
     assert state["config"]["data"]["global_batch"] == 4 and state["config"]["model"]["resolution"] == 32
     logged = [json.loads(ln)["step"] for ln in (run / "log.jsonl").read_text().splitlines() if ln.strip()]
-    assert logged == sorted(set(logged)) and logged[-1] == 8, logged  # cut back to the checkpoint, no repeats
-    _run([str(BIN / "pointdit"), "train", "--out", str(twin), "--max-steps", "8", "--resume"], env)
+    assert logged == sorted(set(logged)) and logged[-1] == 16, logged  # cut back to the checkpoint, no repeats
+    _run([str(BIN / "pointdit"), "train", "--out", str(twin), "--max-steps", "16", "--resume"], env)
     for k, v in _weights(final).items():  # the resume is a pure function of the checkpoint
-        assert torch.equal(v, _weights(twin / "checkpoints" / "step_00000008.pt")[k]), k
+        assert torch.equal(v, _weights(twin / "checkpoints" / "step_00000016.pt")[k]), k
 
     # the uninterrupted 2-rank run: same samples, other all-reduce order -> equal to float rounding
     straight = tmp_path / "straight"
     job = _torchrun(2, ["train", *TRAIN, "--source", mixture, "--out", str(straight)], env)
     out, _ = job.communicate(timeout=400)
     assert job.returncode == 0, out[-4000:]
-    ref = _weights(straight / "checkpoints" / "step_00000008.pt")
+    ref = _weights(straight / "checkpoints" / "step_00000016.pt")
     for k, v in _weights(final).items():
         torch.testing.assert_close(v, ref[k], rtol=1e-3, atol=1e-5, msg=k)
 
