@@ -24,7 +24,7 @@ if TYPE_CHECKING:
     from datakit.fields import FieldError, Rule, build_dataclass, check_dataclass, checked, coerce_value
     from datakit.format.manifest import manifest_metadata, read_manifest
     from datakit.format.shards import ShardCache, ShardReader, decode_mask, encode_mask, sample_from_row
-    from datakit.load.augment import DEFAULT_TRAIN_PRESET, PRESETS, AugmentConfig
+    from datakit.load.augment import DEFAULT_TRAIN_PRESET, PHOTO_COLUMNS, PRESETS, AugmentConfig
     from datakit.load.augment import augment as augment_sample
     from datakit.load.mixture import MixtureSpec, load_spec, read_parquet_schema
     from datakit.load.samples import iter_samples, read_sample
@@ -53,6 +53,7 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "AugmentConfig": ("datakit.load.augment", "AugmentConfig"),
     "PRESETS": ("datakit.load.augment", "PRESETS"),
     "DEFAULT_TRAIN_PRESET": ("datakit.load.augment", "DEFAULT_TRAIN_PRESET"),
+    "PHOTO_COLUMNS": ("datakit.load.augment", "PHOTO_COLUMNS"),  # photometric draws shipped to the device
     "augment_sample": ("datakit.load.augment", "augment"),
     # datasets and mixtures
     "MixtureSpec": ("datakit.load.mixture", "MixtureSpec"),
@@ -111,6 +112,7 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "DEFAULT_TRAIN_PRESET",
     "FieldError",
     "MixtureSpec",
+    "PHOTO_COLUMNS",
     "PRESETS",
     "PointMapStream",
     "Rule",

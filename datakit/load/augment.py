@@ -29,12 +29,26 @@ never on the number of workers or ranks.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
+from datakit.load.photometric import (
+    PHOTO_COLUMNS,
+    PhotoDraw,
+    adjust_brightness,
+    adjust_contrast,
+    adjust_hue,
+    adjust_saturation,
+    apply_photometric,
+    autocontrast,
+    equalize,
+    gaussian_blur,
+    grayscale,
+    jpeg,
+    permute_channels,
+)
 from datakit.seeding import seeded_rng
 
 # cv2 threads would fight the loader's worker processes for the same cores.
@@ -272,116 +286,34 @@ def apply_window(
 
 # --- photometric --------------------------------------------------------------------------------------------------
 
-_RAMP = np.arange(256, dtype=np.float32)
 
-
-def _table(values: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(values), 0, 255).astype(np.uint8)
-
-
-def _lut(img: np.ndarray, table: np.ndarray) -> np.ndarray:
-    return cv2.LUT(img, _table(table))
-
-
-def _gray(img: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-
-
-def adjust_brightness(img: np.ndarray, factor: float) -> np.ndarray:
-    """``clip(rint(x * factor))`` per value; cv2's SIMD scaling computes exactly that (float32 product, round
-    half to even, saturate), twice as fast as the equivalent LUT (a test compares them on every value)."""
-    return cv2.convertScaleAbs(img, alpha=factor)  # the factor is positive: the abs never acts
-
-
-def adjust_contrast(img: np.ndarray, factor: float) -> np.ndarray:
-    """Blend with the mean grey level: ``clip(rint(x * factor + (1 - factor) * mean))`` per value (a LUT: cv2's
-    addWeighted rounds the sum differently in about 1 value in 300)."""
-    mean = cv2.sumElems(_gray(img))[0] / (
-        img.shape[0] * img.shape[1]
-    )  # exact integer sum / n, as numpy's mean
-    return _lut(img, _RAMP * factor + (1.0 - factor) * mean)
-
-
-def adjust_saturation(img: np.ndarray, factor: float) -> np.ndarray:
-    gray3 = cv2.cvtColor(_gray(img), cv2.COLOR_GRAY2RGB)
-    return cv2.addWeighted(img, factor, gray3, 1.0 - factor, 0.0)
-
-
-def adjust_hue(img: np.ndarray, shift: float) -> np.ndarray:
-    """Rotate the hue by ``shift`` of a full turn (HSV with the full 0..255 hue range).
-
-    The rotation is uint8 addition in place on the H plane, whose wrap-around is the mod 256 of a turn."""
-    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV_FULL)
-    h = hsv[..., 0]
-    np.add(h, np.uint8(int(round(shift * 256)) % 256), out=h)
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL)
-
-
-def autocontrast(img: np.ndarray) -> np.ndarray:
-    """Stretch each channel's [min, max] to [0, 255] (a flat channel is left alone); one 3-channel LUT."""
-    table = np.empty((256, 1, 3), np.float32)
-    for ch, plane in enumerate(cv2.split(img)):
-        lo, hi = cv2.minMaxLoc(plane)[:2]
-        table[:, 0, ch] = (_RAMP - lo) * (255.0 / (hi - lo)) if hi > lo else _RAMP
-    return cv2.LUT(img, _table(table))
-
-
-def equalize(img: np.ndarray) -> np.ndarray:
-    return cv2.merge([cv2.equalizeHist(plane) for plane in cv2.split(img)])
-
-
-def permute_channels(img: np.ndarray, order: np.ndarray) -> np.ndarray:
-    """``img[..., order]`` through cv2 (split + merge: 6x faster than numpy's fancy indexing)."""
-    planes = cv2.split(img)
-    return cv2.merge([planes[int(k)] for k in order])
-
-
-def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
-    k = 2 * math.ceil(3 * sigma) + 1
-    return cv2.GaussianBlur(img, (k, k), sigma)
-
-
-def jpeg(img: np.ndarray, quality: int) -> np.ndarray:
-    """Encode (the codec takes BGR) and decode straight to RGB: the same bytes as swapping by hand."""
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
-    )
-    if not ok:
-        raise RuntimeError("cv2 could not JPEG-encode an image")
-    # our encoder writes no EXIF, so skipping the orientation lookup changes nothing and saves a third
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION)
-
-
-def grayscale(img: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(_gray(img), cv2.COLOR_GRAY2RGB)
+def draw_photometric(cfg: AugmentConfig, rng: np.random.Generator) -> PhotoDraw:
+    """The draws of ``photometric``, in its order: applying them is the same as drawing while applying."""
+    jitter, order = None, ()
+    if cfg.jitter_p > 0 and rng.random() < cfg.jitter_p:
+        jitter = (
+            float(rng.uniform(1 - cfg.brightness, 1 + cfg.brightness)),
+            float(rng.uniform(1 - cfg.contrast, 1 + cfg.contrast)),
+            float(rng.uniform(1 - cfg.saturation, 1 + cfg.saturation)),
+            float(rng.uniform(-cfg.hue, cfg.hue)),
+        )
+        order = tuple(int(k) for k in rng.permutation(4))
+    sigma = float(rng.uniform(*cfg.blur_sigma)) if cfg.blur_p > 0 and rng.random() < cfg.blur_p else None
+    auto = bool(cfg.autocontrast_p > 0 and rng.random() < cfg.autocontrast_p)
+    equal = bool(cfg.equalize_p > 0 and rng.random() < cfg.equalize_p)
+    perm = None
+    if cfg.channel_permute_p > 0 and rng.random() < cfg.channel_permute_p:
+        perm = tuple(int(k) for k in rng.permutation(3))
+    quality = None
+    if cfg.jpeg_p > 0 and rng.random() < cfg.jpeg_p:
+        quality = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
+    gray = bool(cfg.grayscale_p > 0 and rng.random() < cfg.grayscale_p)
+    return PhotoDraw(jitter, order, sigma, auto, equal, perm, quality, gray)
 
 
 def photometric(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
     """Image-only ops of A.3 on a uint8 RGB image; returns a new uint8 image (or ``img`` when nothing ran)."""
-    if cfg.jitter_p > 0 and rng.random() < cfg.jitter_p:
-        factors = (
-            rng.uniform(1 - cfg.brightness, 1 + cfg.brightness),
-            rng.uniform(1 - cfg.contrast, 1 + cfg.contrast),
-            rng.uniform(1 - cfg.saturation, 1 + cfg.saturation),
-            rng.uniform(-cfg.hue, cfg.hue),
-        )
-        ops = (adjust_brightness, adjust_contrast, adjust_saturation, adjust_hue)
-        for k in rng.permutation(4):
-            if (k < 3 and factors[k] != 1.0) or (k == 3 and factors[k] != 0.0):
-                img = ops[k](img, float(factors[k]))
-    if cfg.blur_p > 0 and rng.random() < cfg.blur_p:
-        img = gaussian_blur(img, float(rng.uniform(*cfg.blur_sigma)))
-    if cfg.autocontrast_p > 0 and rng.random() < cfg.autocontrast_p:
-        img = autocontrast(img)
-    if cfg.equalize_p > 0 and rng.random() < cfg.equalize_p:
-        img = equalize(img)
-    if cfg.channel_permute_p > 0 and rng.random() < cfg.channel_permute_p:
-        img = permute_channels(img, rng.permutation(3))
-    if cfg.jpeg_p > 0 and rng.random() < cfg.jpeg_p:
-        img = jpeg(img, int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1)))
-    if cfg.grayscale_p > 0 and rng.random() < cfg.grayscale_p:
-        img = grayscale(img)
-    return img
+    return apply_photometric(img, draw_photometric(cfg, rng))
 
 
 # --- one sample ---------------------------------------------------------------------------------------------------
@@ -425,6 +357,7 @@ def augment_into(
     out_image: np.ndarray,
     out_points: np.ndarray,
     out_mask: np.ndarray,
+    photo_row: np.ndarray | None = None,
 ) -> Window:
     """``augment`` written straight into one sample's slots of a batch, channels first: ``out_image`` (3,S,S)
     uint8, ``out_points`` (3,S,S) float16 or float32, ``out_mask`` (S,S) uint8 (the loader's batch layout).
@@ -432,6 +365,11 @@ def augment_into(
     Same values as ``augment`` (a test holds them equal); the difference is the copies it saves: the planes
     are split once into the batch (no HWC temporaries, no float conversion of the image), and points keep
     their stored bits when ``out_points`` has the stored dtype (float16 -> float32 is exact when it has not).
+
+    ``photo_row`` (float64, ``PHOTO_COLUMNS``): photometry on the device. The draws are made here, from the
+    same generator in the same order, and written to the row instead of applied; a sample whose JPEG draw
+    fires (JPEG cannot run on the device) is done whole here and ships ``device`` = 0, as does one without
+    random augmentation.
     """
     h, w = _check(image, points, mask)
     size = out_mask.shape[0]
@@ -445,9 +383,16 @@ def augment_into(
         )
     win = plan_window(h, w, size, cfg, rng)
     img, pts, msk = apply_window(image, points, mask, win, size, cfg, copy=False)
+    if photo_row is not None:
+        photo_row[:] = 0.0
     if rng is not None:
-        img = photometric(img, cfg, rng)
-    cv2.split(img, list(out_image))
+        draw = draw_photometric(cfg, rng)
+        if photo_row is None or draw.jpeg_quality is not None:
+            img = apply_photometric(img, draw)
+        else:
+            draw.to_row(photo_row)
+    # a native crop is a strided view: cv2.split copies it slowly (0.22 ms at 512), a contiguous copy first is 5x faster
+    cv2.split(img if img.flags.c_contiguous else np.ascontiguousarray(img), list(out_image))
     if out_points.dtype == pts.dtype:
         cv2.split(_bits(pts), list(_bits(out_points)))
     else:
@@ -457,7 +402,21 @@ def augment_into(
 
 
 __all__ = [
+    "PHOTO_COLUMNS",
     "AugmentConfig",
+    "PhotoDraw",
+    "adjust_brightness",
+    "adjust_contrast",
+    "adjust_hue",
+    "adjust_saturation",
+    "apply_photometric",
+    "autocontrast",
+    "draw_photometric",
+    "equalize",
+    "gaussian_blur",
+    "grayscale",
+    "jpeg",
+    "permute_channels",
     "PRESETS",
     "Window",
     "augment",

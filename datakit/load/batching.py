@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from datakit.format.shards import MASK_SKY, MASK_VALID
-from datakit.load.augment import AugmentConfig, augment_into, sample_rng
+from datakit.load.augment import PHOTO_COLUMNS, AugmentConfig, augment_into, sample_rng
 from datakit.load.row_index import RowIndex
 
 # skips are the stream's to report: they are logged under its name, where users' log filters look for them
@@ -132,18 +132,22 @@ def assemble_batch(
     augment: AugmentConfig,
     seed: int | None,
     shared: bool,
+    photometric_on_device: bool = False,
 ) -> dict[str, Any]:
     """The contract's tensors, ids and datasets for positions ``start``, ``start + 1``, ... (rows ``row_numbers``).
 
     ``read(position, row)`` returns (row read, arrays) or raises ``Unreadable`` (the sample is dropped);
     ``seed``: the augmentation draws ``sample_rng(seed, position, id)`` (None: no random augmentation);
-    ``shared``: allocate in shared memory (inside a DataLoader worker)."""
+    ``shared``: allocate in shared memory (inside a DataLoader worker); ``photometric_on_device``: ship each
+    sample's photometric draws as ``photometric`` (B, len(PHOTO_COLUMNS)) float64 instead of applying them
+    (``augment_into``'s ``photo_row``; the trainer applies them with ``pointdit.train.device_augment``)."""
     n = len(row_numbers)
     # written per sample straight into the contract's layout (uint8 image, points as stored): no conversion
     # pass and no batch-sized temporaries on the worker; pointdit.train.batch.to_device widens on the device
     image_t = batch_tensor((n, 3, size, size), torch.uint8, shared)
     points_t = batch_tensor((n, 3, size, size), torch.float16, shared)
     msk = np.empty((n, size, size), np.uint8)
+    photo_t = batch_tensor((n, len(PHOTO_COLUMNS)), torch.float64, shared) if photometric_on_device else None
     ids, datasets = [], []
     keep = np.ones(n, bool)
     for j, row in enumerate(row_numbers):
@@ -158,16 +162,20 @@ def assemble_batch(
             points_t = batch_tensor((n, 3, size, size), torch.float32, shared).copy_(points_t)
         sid = rows.sample_id(row)
         rng = sample_rng(seed, g, sid) if seed is not None else None
-        augment_into(image, points, mask, augment, rng, image_t[j].numpy(), points_t[j].numpy(), msk[j])
+        photo_row = None if photo_t is None else photo_t[j].numpy()
+        augment_into(
+            image, points, mask, augment, rng, image_t[j].numpy(), points_t[j].numpy(), msk[j], photo_row
+        )
         ids.append(sid)
         datasets.append(rows.comps[rows.comp_code[row]])
     if not keep.all():
         sel = torch.from_numpy(np.flatnonzero(keep))
         image_t, points_t, msk = image_t[sel], points_t[sel], msk[keep]
+        photo_t = None if photo_t is None else photo_t[sel]
     valid_t, sky_t = (batch_tensor(msk.shape, torch.bool, shared) for _ in range(2))
     mask_bit(msk, MASK_VALID, valid_t.numpy())
     mask_bit(msk, MASK_SKY, sky_t.numpy())
-    return {
+    out = {
         "image": image_t,
         "points": points_t,
         "valid": valid_t,
@@ -175,6 +183,9 @@ def assemble_batch(
         "id": ids,
         "dataset": datasets,
     }
+    if photo_t is not None:
+        out["photometric"] = photo_t
+    return out
 
 
 def mask_bit(mask: np.ndarray, bit: int, out: np.ndarray) -> np.ndarray:

@@ -91,6 +91,8 @@ class PointMapStream(IterableDataset):
     ``epoch_size``: samples per epoch, overriding the mixture spec's (default: the total number of rows).
     ``cache_dir`` / ``cache_limit``: a node-local cache of shards read from an object store (a directory
     every process of the node may share; a byte count or ``"50GB"``, None: unbounded).
+    ``photometric_on_device``: the photometric draws are shipped as ``batch["photometric"]`` instead of applied
+    (``pointdit.train.device_augment`` applies them after ``to_device``; JPEG samples stay on the CPU whole).
     """
 
     # Inside DataLoader workers, batches are allocated in shared memory (only a handle crosses the process
@@ -116,6 +118,7 @@ class PointMapStream(IterableDataset):
         rows: list[int] | np.ndarray | None = None,
         cache_dir: str | Path | None = None,
         cache_limit: int | str | None = None,
+        photometric_on_device: bool = False,
     ) -> None:
         super().__init__()
         if resolution <= 0 or batch_size <= 0:
@@ -130,6 +133,7 @@ class PointMapStream(IterableDataset):
         self.batch_size = int(batch_size)
         self.steps = steps
         self.max_retries = max_retries
+        self.photometric_on_device = bool(photometric_on_device)
         self._ahead: ReadAhead | None = None
         if not self.train:
             self.augment = AugmentConfig.preset("none")
@@ -371,6 +375,7 @@ class PointMapStream(IterableDataset):
             augment=self.augment,
             seed=self.seed if random else None,
             shared=self.share_batches and get_worker_info() is not None,
+            photometric_on_device=self.photometric_on_device,
         )
         return {**batch, "step": step, "skipped": self._skips.count, "worker": worker, "pid": self._pid}
 

@@ -4,7 +4,8 @@ Owns ``trainer`` (the loop, which only delegates), ``config`` (the dataclass tre
 loading), ``state`` (everything a checkpoint holds, saved and restored in one place), ``log`` (losses,
 scalars, progress, prediction pictures), ``distributed`` (process groups, DDP / FSDP wrapping), ``ema`` (the
 two averages), ``checkpoint`` (atomic writes, safe reads), ``batch`` (the receiving side of the loader's
-batch contract), and the sharded checkpoints: ``dcp`` (the train state as a DCP checkpoint, any world size),
+batch contract), ``device_augment`` (the loader's photometric draws applied on the device), and the
+sharded checkpoints: ``dcp`` (the train state as a DCP checkpoint, any world size),
 ``dcp_store`` (step directories on disk or s3://, the safe metadata reader), ``export`` (either format read as
 one dict; consolidation into one ``.pt``) and ``saving`` (which format a run writes, resuming from either).
 May import: ``pointdit.model``, ``pointdit.visualize`` and ``datakit`` (the face). Used by the command line,

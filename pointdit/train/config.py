@@ -84,6 +84,7 @@ class DataSection:
     epoch_size: int | None = checked(None, ge=1)  # samples per epoch; None = samples in the source
     cache_dir: str | None = None  # node-local cache of shards read from an object store (datakit.store.cache)
     cache_limit: str | None = None  # its size: bytes or "50GB" / "512MiB" (None: unbounded); rule in validate
+    photometric_on_device: bool = False  # colour jitter etc. after to_device (pointdit.train.device_augment)
 
 
 @dataclass

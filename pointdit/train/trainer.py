@@ -33,6 +33,7 @@ from pointdit.model.normalize import NormalizedPoints, normalize_points
 from pointdit.train import checkpoint as ckpt
 from pointdit.train.batch import to_device
 from pointdit.train.config import TrainConfig, check_resume, load_config
+from pointdit.train.device_augment import augment_on_device
 from pointdit.train.distributed import (
     DistInfo,
     all_reduce_sum_int,
@@ -125,6 +126,7 @@ def train_step(parts: StepParts, batch: dict, step: int, lr: float) -> StepOutpu
     """One optimisation step on a loader batch (the loop's body; ``pointdit bench`` times this same function):
     to the device, normalise, per-sample t and noise, forward and backward, clip, AdamW, both EMAs."""
     on = to_device(batch, parts.device)  # uint8 image / float16 points, widened on the device
+    on = augment_on_device(on, batch)  # the loader's photometric draws, when it shipped them
     norm = normalize_points(on["points"], on["valid"], on["sky"])
     shape = tuple(norm.points.shape[1:])
     t, eps = draw_time_and_noise(list(batch["id"]), shape, parts.seed, step, parts.flow, parts.device)
@@ -170,6 +172,7 @@ def build_stream(cfg: TrainConfig, info: DistInfo, train: bool = True):
         epoch_size=cfg.data.epoch_size,
         cache_dir=cfg.data.cache_dir,
         cache_limit=cfg.data.cache_limit,
+        photometric_on_device=cfg.data.photometric_on_device,
     )
 
 
