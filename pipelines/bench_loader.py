@@ -10,6 +10,9 @@ OmniWorld-Game / Synscapes) it times, side by side in one run:
   - no augmentation: ``PointMapStream`` with the evaluation transform (shorter side to S, centre crop) and
     batch assembly in the contract's layout (uint8 image, float16 points);
   - full augmentation: the paper's stage-1 (256) / stage-2 (512) geometric and photometric augmentation;
+  - with ``--photometric-on-device``, also the CPU part of the same with ``photometric_on_device=True``:
+    geometry, the draws and the JPEG samples (whole) stay on the CPU, the rest of the photometry goes to the
+    device (``pointdit.train.device_augment``, timed on a GPU by ``pipelines.gpu_check``);
   - full augmentation, float32 contract: the same, then the image widened to float32 / 255 and the points
     to float32 on the worker (what the loader sent before the uint8 / float16 contract);
 * through a ``DataLoader`` with ``--loader-workers`` processes (wall time of the consuming process, so it
@@ -19,11 +22,14 @@ OmniWorld-Game / Synscapes) it times, side by side in one run:
   sample that cross the process boundary.
 
 Then the CPU cores per GPU that PointDiT-B needs at 40 % of an H100 (about 1,700 samples/s at 256 and 360 at
-512, docs/model.md) = target / (full-augmentation samples/s per process). Every timing is the best of
+512, docs/model.md) = target / (full-augmentation samples/s per process), both ways with
+``--photometric-on-device`` (``cores_per_gpu`` in the JSON is then the device way's; both are there too). Every
+timing is the best of
 ``--repeats`` passes over the same rows after a warm-up pass (shards open, files in the page cache), so it
 measures CPU cost, not disk or network.
 
     python -m pipelines.bench_loader [--out DIR] [--n 16] [--samples 128] [--repeats 3] [--loader-workers 2]
+        [--photometric-on-device]
 """
 
 from __future__ import annotations
@@ -108,20 +114,45 @@ def _best(fn: Callable[[], None], repeats: int, clock: Callable[[], float] = tim
     return min(times)
 
 
+DEVICE_MODE = "  full, photometric on device (CPU part)"
+
+
+def batch_draw_bytes(s: PointMapStream) -> int:
+    """Bytes a sample's shipped photometric draws add to what crosses the process boundary."""
+    return s.make_batch(0)["photometric"][0].numel() * 8
+
+
 def ipc_bytes(batch: dict[str, Any]) -> int:
     """Tensor bytes of one batch (what a worker hands over; the id strings are noise beside them)."""
     return sum(batch[k].numel() * batch[k].element_size() for k in BATCH_KEYS)
 
 
 def bench_resolution(
-    ds: Path, size: int, hw: tuple[int, int], samples: int, batch: int, repeats: int, workers: int
+    ds: Path,
+    size: int,
+    hw: tuple[int, int],
+    samples: int,
+    batch: int,
+    repeats: int,
+    workers: int,
+    photometric_on_device: bool = False,
 ) -> list[Result]:
     steps = max(1, samples // batch)
     n = steps * batch
     preset = "stage1" if size <= 256 else "stage2"
 
-    def stream(augment: str, cls: type[PointMapStream] = PointMapStream, k: int = 1) -> PointMapStream:
-        return cls(ds, size, seed=0, augment=augment, batch_size=batch, steps=steps * k)
+    def stream(
+        augment: str, cls: type[PointMapStream] = PointMapStream, k: int = 1, on_device: bool = False
+    ) -> PointMapStream:
+        return cls(
+            ds,
+            size,
+            seed=0,
+            augment=augment,
+            batch_size=batch,
+            steps=steps * k,
+            photometric_on_device=on_device,
+        )
 
     ref = stream(preset)
     seq = ref.sequence()
@@ -141,9 +172,11 @@ def bench_resolution(
 
         return go
 
-    def run(augment: str, cls: type[PointMapStream] = PointMapStream) -> Callable[[], None]:
+    def run(
+        augment: str, cls: type[PointMapStream] = PointMapStream, on_device: bool = False
+    ) -> Callable[[], None]:
         def go() -> None:
-            for _ in stream(augment, cls):
+            for _ in stream(augment, cls, on_device=on_device):
                 pass
 
         return go
@@ -160,6 +193,9 @@ def bench_resolution(
         (f"full augmentation ({preset})", _best(run(preset), repeats), new_bytes),
         ("  full, float32 contract", _best(run(preset, Float32ContractStream), repeats), old_bytes),
     ]
+    if photometric_on_device:
+        t = _best(run(preset, on_device=True), repeats)
+        per_process.append((DEVICE_MODE, t, new_bytes + batch_draw_bytes(stream(preset, on_device=True))))
     src = f"{hw[0]}x{hw[1]}"
     out = [Result(size, src, mode, n / t, 1e3 * t / n, t_floor / t, b) for mode, t, b in per_process]
     if workers:
@@ -196,6 +232,11 @@ def main(argv: list[str] | None = None) -> int:
         help="also time DataLoaders with this many workers, both contracts (0: skip)",
     )
     p.add_argument(
+        "--photometric-on-device",
+        action="store_true",
+        help="also time the loader's CPU part with the photometric ops on the device; cores_per_gpu counts that",
+    )
+    p.add_argument(
         "--source",
         choices=("local", "s3"),
         default="local",
@@ -218,7 +259,16 @@ def main(argv: list[str] | None = None) -> int:
         hw = _parse_hw(src)
         ds = prepared[size] = prepare(out, hw, args.n)
         results.extend(
-            bench_resolution(ds, size, hw, args.samples, args.batch, args.repeats, args.loader_workers)
+            bench_resolution(
+                ds,
+                size,
+                hw,
+                args.samples,
+                args.batch,
+                args.repeats,
+                args.loader_workers,
+                args.photometric_on_device,
+            )
         )
 
     print(
@@ -237,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r.ms_per_sample:>10.2f} {xf:>8} {kb:>8}"
         )
     print()
-    needs = {}
+    needs, needs_dev = {}, {}
     for size, target in TARGETS.items():
         full = next(r for r in results if r.resolution == size and r.mode.startswith("full"))
         floor = next(r for r in results if r.resolution == size and r.mode.startswith("floor"))
@@ -246,7 +296,18 @@ def main(argv: list[str] | None = None) -> int:
             f"PointDiT-B at {size}: {target:,.0f} samples/s per GPU needs {needs[size]:.1f} loader cores per GPU "
             f"with full augmentation ({target / floor.samples_per_s:.1f} for the bare reads alone)"
         )
-        dl = {r.mode.split(": ", 1)[1]: r for r in results if r.resolution == size and ": " in r.mode}
+        dev = next((r for r in results if r.resolution == size and r.mode == DEVICE_MODE), None)
+        if dev is not None:
+            needs_dev[size] = target / dev.samples_per_s
+            print(
+                f"  with the photometric ops on the device: {needs_dev[size]:.1f} loader cores per GPU "
+                f"(JPEG samples and the geometry stay on the CPU)"
+            )
+        dl = {
+            r.mode.split(": ", 1)[1]: r
+            for r in results
+            if r.resolution == size and r.mode.startswith("DataLoader")
+        }
         if dl:
             old, new = dl["float32 contract"], dl["uint8/f16, shared by worker"]
             print(
@@ -263,7 +324,16 @@ def main(argv: list[str] | None = None) -> int:
         print_s3_vs_local(s3, w, args.batch)
     if args.json:
         Path(args.json).write_text(
-            json.dumps({"results": [asdict(r) for r in results], "cores_per_gpu": needs, "s3": s3}, indent=2)
+            json.dumps(
+                {
+                    "results": [asdict(r) for r in results],
+                    "cores_per_gpu": needs_dev or needs,
+                    "cores_per_gpu_photometric_on_cpu": needs,
+                    "cores_per_gpu_photometric_on_device": needs_dev or None,
+                    "s3": s3,
+                },
+                indent=2,
+            )
         )
     if tmp is not None:
         tmp.cleanup()

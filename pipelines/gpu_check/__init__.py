@@ -13,7 +13,8 @@ a note, never cut short silently):
    with the frozen encoder, clip, AdamW, two EMAs) for B / L / H at 256 and 512 at the largest batch that fits
    (doubling, then bisection on OOM: ``find_max_batch``): samples/s, achieved TFLOP/s from the model's own count
    (``flops_breakdown``), MFU against the device's dense bf16 peak (``PEAK_BF16_TFLOPS``), peak memory.
-3. inference latency at 512, batch 1, 1 and 4 Euler steps: median of 20 after warm-up, synchronised.
+3. inference latency at 512, batch 1, 1 and 4 Euler steps: median of 20 after warm-up, synchronised; then the
+   photometric ops on the device (``data.photometric_on_device``) at 256 and 512, ms per batch, CUDA only.
 4. the data path: the real trainer (tiny model, procedural shards, loader workers) for N steps uninterrupted
    and as N/2 + resume, final weights compared bit for bit (in a subprocess with deterministic settings).
 5. evaluation throughput (``evaluate_benchmark`` at 512, 1 step, metrics with BF1 included) and
@@ -24,7 +25,7 @@ The DINOv3 encoders are built from randomly initialised ``transformers`` configs
 network, and timing does not depend on the weights; every model here has random weights.
 
 The parts (none imports a later one): ``budget`` (peaks, MFU, batch search, time budget), ``counters`` (host
-reads, CUDA syncs), ``train_step``, ``attention``, ``latency``, ``data_path``, ``eval_predict``, ``report`` (the
+reads, CUDA syncs), ``train_step``, ``attention``, ``latency``, ``device_augment``, ``data_path``, ``eval_predict``, ``report`` (the
 run, its notes and table) and ``__main__`` (the options).
 """
 
@@ -42,6 +43,7 @@ from pipelines.gpu_check.budget import (
 )
 from pipelines.gpu_check.counters import HostReadCounter, cuda_sync_counter, trainer_read_counter
 from pipelines.gpu_check.data_path import data_path_child, make_shards, run_data_path
+from pipelines.gpu_check.device_augment import bench_device_augment
 from pipelines.gpu_check.eval_predict import bench_eval, bench_predict
 from pipelines.gpu_check.latency import PAPER_LATENCY_MS, bench_latency
 from pipelines.gpu_check.report import RANDOM_WEIGHTS_NOTE, environment, notes, print_table, run
@@ -57,6 +59,7 @@ __all__ = [
     "OpRecorder",
     "TrainStep",
     "achieved_tflops",
+    "bench_device_augment",
     "bench_eval",
     "bench_latency",
     "bench_predict",

@@ -16,6 +16,7 @@ import torch
 from pipelines.gpu_check.attention import check_attention
 from pipelines.gpu_check.budget import Budget, free_memory, peak_tflops
 from pipelines.gpu_check.data_path import make_shards, run_data_path
+from pipelines.gpu_check.device_augment import bench_device_augment
 from pipelines.gpu_check.eval_predict import bench_eval, bench_predict
 from pipelines.gpu_check.latency import bench_latency
 from pipelines.gpu_check.train_step import bench_train, build
@@ -62,6 +63,7 @@ def run(args) -> dict[str, Any]:
         "train": [],
         "latency": [],
         "data_path": None,
+        "device_augment": None,
         "eval": None,
         "predict": None,
         "notes": [],
@@ -119,6 +121,10 @@ def run(args) -> dict[str, Any]:
         del model
         free_memory()
 
+    # 3b: the photometric ops on the device (data.photometric_on_device), CUDA only
+    report["device_augment"] = part(
+        "device augment", 3 if args.quick else 10, bench_device_augment, dev, 3 if args.quick else 10
+    )
     # 4: the data path (subprocess, deterministic)
     report["data_path"] = part(
         "data path",
@@ -264,6 +270,8 @@ def print_table(r: dict[str, Any]) -> None:
         print(
             f"\ndata path: {json.dumps({k: dp.get(k) for k in ('device', 'steps', 'bit_exact', 'tensors_differing', 'host_reads_at_non_log_steps', 'samples_per_s_first_half', 'error') if k in dp})}"
         )
+    for row in r.get("device_augment") or []:
+        print(f"device augment: {json.dumps(row)}")
     for key in ("eval", "predict"):
         if r.get(key):
             print(f"{key}: {json.dumps(r[key])}")
