@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from datakit import FieldError, Rule
+from datakit import FieldError, Rule, show_defaults
 from pointdit.model.configs import config_names
 
 # What each command's numeric options may be (argparse checks only their type): checked before any work, so a
@@ -160,23 +160,33 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--config", default=None, help="YAML recipe (configs/*.yaml)")
     t.add_argument("--source", default=None, help="mixture parquet or a dataset's manifest (data.source)")
     t.add_argument("--out", default=None, help="run directory (run.out)")
-    t.add_argument("--max-steps", type=int, default=None)
+    t.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="stop after N steps (run.max_steps; default: the config's)",
+    )
     t.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.pt")
-    t.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="config override")
+    t.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.FIELD=VALUE",
+        help="config override, repeatable (default: none)",
+    )
     t.set_defaults(func=_checked(_cmd_train))
 
     e = sub.add_parser("eval", help="evaluate a checkpoint on benchmark shards")
-    e.add_argument("--checkpoint", required=True)
+    e.add_argument("--checkpoint", required=True, help="checkpoint .pt or a run directory")
     e.add_argument("--mixture", default="manifests/eval.yaml", help="eval spec (YAML) or a mixture/manifest")
     e.add_argument("--root", default=None, help="folder holding one converted dataset per benchmark")
-    e.add_argument("--resolution", type=int, default=512)
-    e.add_argument("--steps", type=int, nargs="+", default=[1])
-    e.add_argument("--init", choices=["zeros", "noise"], default="zeros")
-    e.add_argument("--seeds", type=int, nargs="+", default=[0])
-    e.add_argument("--out", default="report")
+    e.add_argument("--resolution", type=int, default=512, help="working resolution in pixels")
+    e.add_argument("--steps", type=int, nargs="+", default=[1], help="Euler step counts, one setting each")
+    e.add_argument("--init", choices=["zeros", "noise"], default="zeros", help="what sampling starts from")
+    e.add_argument("--seeds", type=int, nargs="+", default=[0], help="noise seeds (with --init noise)")
+    e.add_argument("--out", default="report", help="report folder (tables, json/csv, pictures)")
     e.add_argument("--limit", type=int, default=None, help="first N samples per benchmark")
-    e.add_argument("--batch-size", type=int, default=4)
-    e.add_argument("--device", default="auto")
+    e.add_argument("--batch-size", type=int, default=4, help="samples per forward pass")
+    e.add_argument("--device", default="auto", help="auto (CUDA when visible, else CPU), cpu, cuda or cuda:N")
     e.add_argument(
         "--no-ema",
         action="store_true",
@@ -192,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="BF1 on every benchmark, not only those whose data has the bf1 flag (HAMMER, iBims-1, Booster)",
     )
-    e.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
+    e.add_argument("--precision", choices=["bf16", "fp32"], default="bf16", help="autocast dtype on CUDA")
     e.add_argument(
         "--max-norm",
         type=float,
@@ -200,19 +210,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="also drop pixels whose predicted normalised norm exceeds this (2.9 = predict's sky filter); "
         "default: none, every GT-valid pixel is scored (MoGe's protocol)",
     )
-    e.add_argument("--quiet", action="store_true")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=_checked(_cmd_eval))
 
     pr = sub.add_parser("predict", help="image(s) -> point clouds, depth pictures and .npz")
     pr.add_argument("inputs", nargs="+", help="image files or folders")
-    pr.add_argument("--checkpoint", required=True)
-    pr.add_argument("--steps", type=int, default=1)
+    pr.add_argument("--checkpoint", required=True, help="checkpoint .pt or a run directory")
+    pr.add_argument("--steps", type=int, default=1, help="Euler steps")
     pr.add_argument("--resolution", type=int, default=None, help="working resolution (default: the model's)")
-    pr.add_argument("--out", required=True)
-    pr.add_argument("--init", choices=["zeros", "noise"], default="zeros")
-    pr.add_argument("--seed", type=int, default=0)
-    pr.add_argument("--device", default="auto")
-    pr.add_argument("--no-ema", action="store_true")
+    pr.add_argument("--out", required=True, help="output folder (PLY, depth PNG, .npz per image)")
+    pr.add_argument("--init", choices=["zeros", "noise"], default="zeros", help="what sampling starts from")
+    pr.add_argument("--seed", type=int, default=0, help="noise seed (with --init noise)")
+    pr.add_argument(
+        "--device", default="auto", help="auto (CUDA when visible, else CPU), cpu, cuda or cuda:N"
+    )
+    pr.add_argument("--no-ema", action="store_true", help="use the raw weights instead of EMA-1")
     pr.add_argument(
         "--encoder-weights", default=None, help="local DINOv3 directory (default: the checkpoint's)"
     )
@@ -222,13 +234,13 @@ def build_parser() -> argparse.ArgumentParser:
         "bench", help="the trainer's step (forward, backward, AdamW, EMAs): samples/s, peak memory, TFLOP/s"
     )
     b.add_argument("--model", default="tiny", choices=config_names(), help="model configuration")
-    b.add_argument("--resolution", type=int, default=None)
-    b.add_argument("--batch", type=int, default=8)
-    b.add_argument("--steps", type=int, default=5)
-    b.add_argument("--warmup", type=int, default=2)
-    b.add_argument("--device", default="auto")
-    b.add_argument("--precision", default="bf16", choices=["bf16", "fp32"])
-    b.add_argument("--compile", action="store_true")
+    b.add_argument("--resolution", type=int, default=None, help="pixels (default: the model's)")
+    b.add_argument("--batch", type=int, default=8, help="samples per step")
+    b.add_argument("--steps", type=int, default=5, help="timed steps")
+    b.add_argument("--warmup", type=int, default=2, help="untimed steps first")
+    b.add_argument("--device", default="auto", help="auto (CUDA when visible, else CPU), cpu, cuda or cuda:N")
+    b.add_argument("--precision", default="bf16", choices=["bf16", "fp32"], help="autocast dtype on CUDA")
+    b.add_argument("--compile", action="store_true", help="torch.compile the model")
     b.set_defaults(func=_checked(_cmd_bench))
     x = sub.add_parser(
         "export-checkpoint", help="consolidate a checkpoint (a DCP step dir or a run) into one .pt file"
@@ -236,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("src", metavar="RUN_OR_STEP_DIR", help="a run, checkpoint or step dir (local or s3://)")
     x.add_argument("out", metavar="OUT.pt", help="the single-file checkpoint to write")
     x.set_defaults(func=_cmd_export_checkpoint)
-    return p
+    return show_defaults(p)  # every option's help shows its default (datakit.cli.HelpFormatter)
 
 
 def main(argv: list[str] | None = None) -> int:
