@@ -257,6 +257,16 @@ def print_table(res: dict) -> None:
         )
 
 
+def single_threaded() -> None:
+    """One compute thread for every reader, as in a loader worker (``datakit.load.stream``): OpenCV's and
+    torch's pools would otherwise spread one reader's decode over both cores and flatter its wall time."""
+    import cv2
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=64, help="samples (one shard / chunk / tar)")
@@ -267,6 +277,7 @@ def main(argv: list[str] | None = None) -> None:
     for flag, v in (("--n", args.n), ("--size", args.size), ("--rounds", args.rounds)):
         if v < 1:
             raise SystemExit(f"bench_peers: {flag}={v}: expected an integer >= 1")
+    single_threaded()
     tmp = Path(tempfile.mkdtemp(prefix="bench_peers_"))
     try:
         res = run(args.n, args.size, args.rounds, tmp)
