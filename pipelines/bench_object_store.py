@@ -21,10 +21,31 @@ import os
 import queue
 import statistics
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
+
+
+@contextmanager
+def s3_server_env() -> Iterator[Any]:
+    """A local S3 server (bucket ``bench``) whose AWS_* environment holds inside the block, restored after."""
+    from tests.s3server import S3Server
+
+    keys = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION")
+    saved = {k: os.environ.get(k) for k in keys}
+    with S3Server(bucket="bench") as server:
+        os.environ.update(server.env())
+        try:
+            yield server
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
 
 def _obstore_reader(endpoint: str, bucket: str):
@@ -130,55 +151,41 @@ def loader_s3_vs_local(
 
     ``datasets``: resolution -> a converted dataset directory. Starts and stops the server itself."""
     from datakit import PointMapStream, open_store, publish_shard
-    from tests.s3server import S3Server
 
     out: list[dict] = []
-    saved = {k: os.environ.get(k) for k in ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")}
-    with S3Server(bucket="bench") as server:
-        os.environ.update(server.env())
-        try:
-            for size, ds in datasets.items():
-                url = f"s3://bench/{ds.name}"
-                publish_shard(open_store(url), ds, "")
-                preset = "stage1" if size <= 256 else "stage2"
-                w = max(1, workers)
-                steps = max(1, samples // batch) * w
+    with s3_server_env():
+        for size, ds in datasets.items():
+            url = f"s3://bench/{ds.name}"
+            publish_shard(open_store(url), ds, "")
+            preset = "stage1" if size <= 256 else "stage2"
+            w = max(1, workers)
+            steps = max(1, samples // batch) * w
 
-                def run(
-                    src: str, p: int, size: int = size, preset: str = preset, steps: int = steps
-                ) -> float:
-                    stream = PointMapStream(
-                        src, size, augment=preset, batch_size=batch, steps=steps, prefetch=p
-                    )
-                    t = time.perf_counter()
-                    for _ in stream.loader(num_workers=workers):
-                        pass
-                    return time.perf_counter() - t
+            def run(src: str, p: int, size: int = size, preset: str = preset, steps: int = steps) -> float:
+                stream = PointMapStream(src, size, augment=preset, batch_size=batch, steps=steps, prefetch=p)
+                t = time.perf_counter()
+                for _ in stream.loader(num_workers=workers):
+                    pass
+                return time.perf_counter() - t
 
-                n = steps * batch
-                cases = [("local disk", str(ds), 0), ("S3, no read-ahead", url, 0)]
-                cases.append((f"S3, read-ahead {prefetch} batches", url, prefetch))
-                cases.append((f"local disk, read-ahead {prefetch}", str(ds), prefetch))
-                best = {}
-                for label, src, p in cases:
-                    run(src, p)  # warm-up (page cache, server)
-                    best[label] = min(run(src, p) for _ in range(repeats))
-                local = best["local disk"]
-                for label, _, _ in cases:
-                    out.append(
-                        {
-                            "resolution": size,
-                            "mode": label,
-                            "samples_per_s": n / best[label],
-                            "x_local": local / best[label],
-                        }
-                    )
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+            n = steps * batch
+            cases = [("local disk", str(ds), 0), ("S3, no read-ahead", url, 0)]
+            cases.append((f"S3, read-ahead {prefetch} batches", url, prefetch))
+            cases.append((f"local disk, read-ahead {prefetch}", str(ds), prefetch))
+            best = {}
+            for label, src, p in cases:
+                run(src, p)  # warm-up (page cache, server)
+                best[label] = min(run(src, p) for _ in range(repeats))
+            local = best["local disk"]
+            for label, _, _ in cases:
+                out.append(
+                    {
+                        "resolution": size,
+                        "mode": label,
+                        "samples_per_s": n / best[label],
+                        "x_local": local / best[label],
+                    }
+                )
     return out
 
 
@@ -208,61 +215,51 @@ def cache_epochs(
 
     from datakit import PointMapStream, open_store, publish_shard
     from datakit.store.cache import NodeCache
-    from tests.s3server import S3Server
 
     ds, cache_root = Path(ds), Path(cache_root)
     shard_bytes = sum(p.stat().st_size for p in (ds / "shards").rglob("*") if p.is_file())
     preset = "stage1" if resolution <= 256 else "stage2"
     out: list[dict] = []
-    saved = {k: os.environ.get(k) for k in ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")}
-    with S3Server(bucket="bench") as server:
-        os.environ.update(server.env())
-        try:
-            url = f"s3://bench/{ds.name}"
-            publish_shard(open_store(url), ds, "")
+    with s3_server_env():
+        url = f"s3://bench/{ds.name}"
+        publish_shard(open_store(url), ds, "")
 
-            def epoch(src: str, e: int, **kw: Any) -> float:
-                probe = PointMapStream(src, resolution, augment=preset, batch_size=batch, **kw)
-                spe = probe.steps_per_epoch
-                stream = PointMapStream(
-                    src, resolution, augment=preset, batch_size=batch, steps=(e + 1) * spe, **kw
-                )
-                stream.load_state_dict(probe.state_dict(step=e * spe))
-                t = time.perf_counter()
-                n = sum(len(b["id"]) for b in stream.loader(num_workers=workers))
-                return n / (time.perf_counter() - t)
+        def epoch(src: str, e: int, **kw: Any) -> float:
+            probe = PointMapStream(src, resolution, augment=preset, batch_size=batch, **kw)
+            spe = probe.steps_per_epoch
+            stream = PointMapStream(
+                src, resolution, augment=preset, batch_size=batch, steps=(e + 1) * spe, **kw
+            )
+            stream.load_state_dict(probe.state_dict(step=e * spe))
+            t = time.perf_counter()
+            n = sum(len(b["id"]) for b in stream.loader(num_workers=workers))
+            return n / (time.perf_counter() - t)
 
-            epoch(str(ds), 0)  # warm-up: the page cache holds the local shards, as it will the cache's
-            limit = max(1, int(shard_bytes * limit_fraction))
-            cases: list[tuple[str, str, dict]] = [
-                ("local disk", str(ds), {}),
-                ("S3, no cache", url, {}),
-                ("S3 + cache", url, {"cache_dir": cache_root / "unbounded"}),
-                (
-                    f"S3 + cache, limit {limit_fraction:g}x data",
-                    url,
-                    {"cache_dir": cache_root / "limited", "cache_limit": limit},
-                ),
-            ]
-            local: list[float] = []
-            for label, src, kw in cases:
-                for e in (0, 1):
-                    node = NodeCache(kw["cache_dir"]) if "cache_dir" in kw else None
-                    before = node.usage().fetched_bytes if node else 0
-                    rate = epoch(src, e, **kw)
-                    if label == "local disk":
-                        local.append(rate)
-                    row = {"mode": label, "epoch": e + 1, "samples_per_s": rate, "x_local": rate / local[e]}
-                    if node is not None:
-                        usage = node.usage()
-                        row.update(fetched_bytes=usage.fetched_bytes - before, cached_bytes=usage.used)
-                    out.append({**row, "resolution": resolution, "shard_bytes": shard_bytes})
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+        epoch(str(ds), 0)  # warm-up: the page cache holds the local shards, as it will the cache's
+        limit = max(1, int(shard_bytes * limit_fraction))
+        cases: list[tuple[str, str, dict]] = [
+            ("local disk", str(ds), {}),
+            ("S3, no cache", url, {}),
+            ("S3 + cache", url, {"cache_dir": cache_root / "unbounded"}),
+            (
+                f"S3 + cache, limit {limit_fraction:g}x data",
+                url,
+                {"cache_dir": cache_root / "limited", "cache_limit": limit},
+            ),
+        ]
+        local: list[float] = []
+        for label, src, kw in cases:
+            for e in (0, 1):
+                node = NodeCache(kw["cache_dir"]) if "cache_dir" in kw else None
+                before = node.usage().fetched_bytes if node else 0
+                rate = epoch(src, e, **kw)
+                if label == "local disk":
+                    local.append(rate)
+                row = {"mode": label, "epoch": e + 1, "samples_per_s": rate, "x_local": rate / local[e]}
+                if node is not None:
+                    usage = node.usage()
+                    row.update(fetched_bytes=usage.fetched_bytes - before, cached_bytes=usage.used)
+                out.append({**row, "resolution": resolution, "shard_bytes": shard_bytes})
     return out
 
 

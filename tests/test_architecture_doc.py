@@ -33,7 +33,8 @@ def _layers() -> list[Path]:
         d
         for pkg in ("datakit", "pointdit")
         for d in (ROOT / pkg).iterdir()
-        if (d / "__init__.py").exists() and not f"{d.relative_to(ROOT).as_posix()}/".startswith(NAMED_AS_FOLDERS)
+        if (d / "__init__.py").exists()
+        and not f"{d.relative_to(ROOT).as_posix()}/".startswith(NAMED_AS_FOLDERS)
     )
 
 

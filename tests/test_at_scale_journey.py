@@ -178,7 +178,9 @@ def test_cluster_to_s3_to_torchrun_kill_resume_eval_predict(tmp_path: Path, s3_s
     assert state["step"] == 16
     assert state["config"]["data"]["global_batch"] == 4 and state["config"]["model"]["resolution"] == 32
     logged = [json.loads(ln)["step"] for ln in (run / "log.jsonl").read_text().splitlines() if ln.strip()]
-    assert logged == sorted(set(logged)) and logged[-1] == 16, logged  # cut back to the checkpoint, no repeats
+    assert logged == sorted(set(logged)) and logged[-1] == 16, (
+        logged
+    )  # cut back to the checkpoint, no repeats
     _run([str(BIN / "pointdit"), "train", "--out", str(twin), "--max-steps", "16", "--resume"], env)
     for k, v in _weights(final).items():  # the resume is a pure function of the checkpoint
         assert torch.equal(v, _weights(twin / "checkpoints" / "step_00000016.pt")[k]), k

@@ -189,7 +189,13 @@ LAYER_MAY_IMPORT = {
     "datakit.load": SHARED | {"datakit.format", "datakit.store"},
     "pointdit.model": {"datakit"},
     "pointdit.train": {"datakit", "pointdit.model", "pointdit.visualize"},
-    "pointdit.evaluate": {"datakit", "pointdit.model", "pointdit.train", "pointdit.loading", "pointdit.visualize"},
+    "pointdit.evaluate": {
+        "datakit",
+        "pointdit.model",
+        "pointdit.train",
+        "pointdit.loading",
+        "pointdit.visualize",
+    },
 }
 
 

@@ -380,8 +380,12 @@ class ShardCache:
             with self._lock:
                 r = self._readers.get(root)
                 if r is None:
-                    r = self._readers[root] = ShardReader(root, direct=self.direct, capacity=self.capacity)
+                    r = self._readers[root] = self._new_reader(root)
         return r
+
+    def _new_reader(self, root: str) -> ShardReader:
+        """The reader of one root (a subclass may read through another store, datakit.load.cached_shards)."""
+        return ShardReader(root, direct=self.direct, capacity=self.capacity)
 
     def arrays(self, root: str, shard: str, group: str) -> tuple[Any, Any, Any]:
         return self.reader(root).arrays(shard, group)

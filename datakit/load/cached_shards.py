@@ -30,15 +30,6 @@ class CachedShardCache(ShardCache):
         self.node = node
         self._stores: dict[str, CachedStore] = {}  # one per remote root: it remembers what was refetched
 
-    def reader(self, root: str) -> ShardReader:
-        r = self._readers.get(root)
-        if r is None:
-            with self._lock:
-                r = self._readers.get(root)
-                if r is None:
-                    r = self._readers[root] = self._new_reader(root)
-        return r
-
     def _new_reader(self, root: str) -> ShardReader:
         if not is_url(root):
             return ShardReader(root, direct=self.direct, capacity=self.capacity)
