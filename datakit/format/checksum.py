@@ -3,7 +3,8 @@
 Why: a manifest is the index of a dataset; a flipped byte in it silently changed ids, intrinsics or depth
 statistics while every shard still verified. Parquet's page checksums (written and verified here) cover data
 pages only, not the footer that holds the schema and the key-value metadata (dataset, points_dtype, the
-mixture's report). So the footer also records a sha256 digest of what a reader decodes:
+mixture's report). So the footer also records a digest of what a reader decodes (crc32c streams, combined
+with sha256):
 
 * per column, over its canonical values (the column's name and type, the row numbers of its nulls, and its
   values: little-endian numbers, or string lengths plus bytes), independent of how the file splits it into
@@ -27,12 +28,13 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
+import google_crc32c
 import numpy as np
 import pyarrow as pa
 
 CHECKSUM_KEY = b"datakit.checksum"
 ALGORITHM_KEY = b"datakit.checksum_algorithm"
-ALGORITHM = b"sha256-columns-1"
+ALGORITHM = b"crc32c-columns-1"
 _OWN_KEYS = (CHECKSUM_KEY, ALGORITHM_KEY)
 
 
@@ -52,9 +54,12 @@ class ColumnHasher:
         self.name = name
         self.type: str | None = None
         self.rows = 0
-        self._values = hashlib.sha256()
-        self._lengths = hashlib.sha256()
-        self._nulls = hashlib.sha256()
+        # crc32c (hardware, ~15 GB/s) over the streams, sha256 over their three crcs: the check is against
+        # damage, and a digest kept in the same file buys nothing against a hostile writer, so the cost is what
+        # matters (sha256 over a 6.2 M-row mixture's ids took a third of its loading time)
+        self._values = google_crc32c.Checksum()
+        self._lengths = google_crc32c.Checksum()
+        self._nulls = google_crc32c.Checksum()
 
     def update(self, array: pa.Array | pa.ChunkedArray) -> None:
         if isinstance(array, pa.ChunkedArray):
