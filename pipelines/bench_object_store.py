@@ -207,8 +207,8 @@ def print_s3_vs_local(results: list[dict], workers: int, batch: int) -> None:
 def cache_epochs(
     ds: Any, resolution: int, batch: int, workers: int, limit_fraction: float, cache_root: Any
 ) -> list[dict]:
-    """Samples/s of training epochs 1 and 2 (full augmentation, ``workers`` DataLoader workers, a new loader
-    per epoch) from local disk, from the local S3 server without a cache, with an unbounded node-local cache
+    """Samples/s of training epochs 1 and 2 (full augmentation, ``workers`` DataLoader workers, one loader
+    for both, as the trainer streams them) from local disk, from the local S3 server without a cache, with an unbounded node-local cache
     and with one limited to ``limit_fraction`` of the shard bytes; and the bytes each epoch fetched into
     the cache (its ledger: every process's whole-object fetches). ``ds``: a converted dataset directory."""
     from pathlib import Path
@@ -224,18 +224,27 @@ def cache_epochs(
         url = f"s3://bench/{ds.name}"
         publish_shard(open_store(url), ds, "")
 
-        def epoch(src: str, e: int, **kw: Any) -> float:
+        def two_epochs(src: str, node: Any, **kw: Any) -> list[tuple[float, int]]:
+            """Epochs 1 and 2 through ONE loader, as the trainer streams them: (samples/s, bytes fetched) each.
+            Epoch 1 counts from the loader's start (its workers' start-up included); epoch 2 from the arrival of
+            its first batch, so the workers' read-ahead into it (a batch or two) is counted in epoch 1."""
             probe = PointMapStream(src, resolution, augment=preset, batch_size=batch, **kw)
             spe = probe.steps_per_epoch
-            stream = PointMapStream(
-                src, resolution, augment=preset, batch_size=batch, steps=(e + 1) * spe, **kw
-            )
-            stream.load_state_dict(probe.state_dict(step=e * spe))
-            t = time.perf_counter()
-            n = sum(len(b["id"]) for b in stream.loader(num_workers=workers))
-            return n / (time.perf_counter() - t)
+            stream = PointMapStream(src, resolution, augment=preset, batch_size=batch, steps=2 * spe, **kw)
+            fetched = (lambda: node.usage().fetched_bytes) if node is not None else (lambda: 0)
+            f0, n = fetched(), [0, 0]
+            t0 = time.perf_counter()
+            t1 = f1 = None
+            for b in stream.loader(num_workers=workers):
+                if int(b["step"]) >= spe and t1 is None:
+                    t1, f1 = time.perf_counter(), fetched()
+                    continue  # the first epoch-2 batch only starts epoch 2's clock
+                n[0 if t1 is None else 1] += len(b["id"])
+            t2 = time.perf_counter()
+            assert t1 is not None and f1 is not None, "the stream ended inside epoch 1"
+            return [(n[0] / (t1 - t0), f1 - f0), (n[1] / (t2 - t1), fetched() - f1)]
 
-        epoch(str(ds), 0)  # warm-up: the page cache holds the local shards, as it will the cache's
+        two_epochs(str(ds), None)  # warm-up: the page cache holds the local shards, as it will the cache's
         limit = max(1, int(shard_bytes * limit_fraction))
         cases: list[tuple[str, str, dict]] = [
             ("local disk", str(ds), {}),
@@ -249,16 +258,13 @@ def cache_epochs(
         ]
         local: list[float] = []
         for label, src, kw in cases:
-            for e in (0, 1):
-                node = NodeCache(kw["cache_dir"]) if "cache_dir" in kw else None
-                before = node.usage().fetched_bytes if node else 0
-                rate = epoch(src, e, **kw)
+            node = NodeCache(kw["cache_dir"]) if "cache_dir" in kw else None
+            for e, (rate, nbytes) in enumerate(two_epochs(src, node, **kw)):
                 if label == "local disk":
                     local.append(rate)
                 row = {"mode": label, "epoch": e + 1, "samples_per_s": rate, "x_local": rate / local[e]}
                 if node is not None:
-                    usage = node.usage()
-                    row.update(fetched_bytes=usage.fetched_bytes - before, cached_bytes=usage.used)
+                    row.update(fetched_bytes=nbytes, cached_bytes=node.usage().used)
                 out.append({**row, "resolution": resolution, "shard_bytes": shard_bytes})
     return out
 
@@ -268,7 +274,7 @@ def print_cache_epochs(results: list[dict], workers: int, batch: int) -> None:
     print(
         f"\nnode-local shard cache: S={r0['resolution']}, {r0['shard_bytes'] / 1e6:.1f} MB of shards on the local "
         f"S3 server (moto on 127.0.0.1, started here); full augmentation, DataLoader x{workers}, batch {batch}, "
-        "a new loader per epoch, wall time"
+        "one loader for both epochs (as the trainer streams them), wall time"
     )
     head = (
         f"{'source':<32} {'epoch':>5} {'samples/s':>10} {'x local':>8} {'MB fetched':>11} {'MB cached':>10}"
