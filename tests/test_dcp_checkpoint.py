@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from pointdit.train import checkpoint as ckpt
-from pointdit.train.config import load_config
 from pointdit.train.export import read_checkpoint
 from pointdit.train.trainer import train
 from tests.fixtures.shards import procedural_dataset
+from tests.fixtures.train_config import tiny_config
 
 STEPS, EVERY = 4, 2
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "tiny.yaml"
@@ -27,21 +27,7 @@ def shards(tmp_path_factory) -> Path:
 
 
 def _cfg(shards: Path, out: Path, steps: int, **extra: str):
-    overrides = [
-        f"data.source={shards / 'manifest.parquet'}",
-        f"run.out={out}",
-        f"run.max_steps={steps}",
-        "model.resolution=32",
-        "data.global_batch=4",
-        f"run.checkpoint_every={EVERY}",
-        "log.every=1",
-        "log.image_every=0",
-        "log.tensorboard=false",
-        "log.progress=false",
-        "optim.blr=1e-2",
-        "optim.warmup_epochs=0.5",
-    ] + [f"{k}={v}" for k, v in extra.items()]
-    return load_config(CONFIG, overrides)
+    return tiny_config(shards, out, steps, **{"run.checkpoint_every": str(EVERY), **extra})
 
 
 @pytest.fixture(scope="module")

@@ -19,6 +19,7 @@ from pointdit.train.config import load_config
 from pointdit.train.export import read_checkpoint
 from pointdit.train.trainer import train
 from tests.fixtures.shards import procedural_dataset
+from tests.fixtures.train_config import tiny_overrides
 from tests.s3server import free_port
 
 pytestmark = pytest.mark.slow  # each case starts torchrun twice (~20-40 s on 2 cores)
@@ -34,22 +35,8 @@ def shards(tmp_path_factory) -> Path:
 
 
 def _overrides(shards: Path, out: Path, steps: int, parallel: str = "ddp") -> list[str]:
-    return [
-        f"data.source={shards / 'manifest.parquet'}",
-        f"run.out={out}",
-        f"run.max_steps={steps}",
-        f"run.parallel={parallel}",
-        "run.checkpoint_format=dcp",
-        f"run.checkpoint_every={HALF}",
-        "model.resolution=32",
-        "data.global_batch=4",
-        "log.every=1",
-        "log.image_every=0",
-        "log.tensorboard=false",
-        "log.progress=false",
-        "optim.blr=1e-2",
-        "optim.warmup_epochs=0.5",
-    ]
+    extra = {"run.parallel": parallel, "run.checkpoint_format": "dcp", "run.checkpoint_every": str(HALF)}
+    return tiny_overrides(shards / "manifest.parquet", out, steps, **extra)
 
 
 def _run(mode: str, overrides: list[str], arg: str = "", ranks: int = 1) -> subprocess.CompletedProcess:

@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from pointdit.train import checkpoint as ckpt
-from pointdit.train.config import load_config
 from pointdit.train.trainer import FlowLoss, draw_time_and_noise, train
 from tests.fixtures.shards import procedural_dataset
+from tests.fixtures.train_config import tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -23,22 +23,7 @@ def shards(tmp_path_factory) -> Path:
 
 
 def _cfg(shards: Path, out: Path, steps: int | str, **extra: str):
-    overrides = [
-        f"data.source={shards / 'manifest.parquet'}",
-        f"run.out={out}",
-        f"run.max_steps={steps}",
-        "model.resolution=32",
-        "data.global_batch=4",
-        "data.num_workers=0",
-        "run.checkpoint_every=3",
-        "log.every=1",
-        "log.image_every=0",
-        "log.tensorboard=false",
-        "log.progress=false",
-        "optim.blr=1e-2",
-        "optim.warmup_epochs=0.5",
-    ] + [f"{k}={v}" for k, v in extra.items()]
-    return load_config(Path(__file__).resolve().parent.parent / "configs" / "tiny.yaml", overrides)
+    return tiny_config(shards, out, steps, **{"data.num_workers": "0", "run.checkpoint_every": "3", **extra})
 
 
 def _same(a: dict, b: dict) -> None:
