@@ -18,7 +18,7 @@ from datakit.convert.publish import loc, out_location
 from datakit.format import manifest as mf
 from datakit.format.shards import ShardReader, sample_from_row
 from datakit.load.mixture import resolve_root
-from datakit.pictures import depth_colormap, label_tile
+from datakit.pictures import depth_colormap, depth_range_m, label_band, label_tile
 from datakit.schema import Sample
 from datakit.store.core import is_url
 
@@ -188,8 +188,14 @@ def mask_picture(valid: np.ndarray, sky: np.ndarray) -> np.ndarray:
     return out
 
 
-def sample_panels(sample: Sample, tile_height: int = 160) -> np.ndarray:
-    """One row: RGB | depth | points as RGB | mask, resized to ``tile_height``."""
+PREVIEW_LEGEND = (
+    "rgb | depth: red near, blue far | points: x, y, z as R, G, B | mask: green valid, blue sky, red invalid"
+)
+
+
+def sample_panels(sample: Sample, tile_height: int = 160, title: str | None = None) -> np.ndarray:
+    """One row: RGB | depth | points as RGB | mask, resized to ``tile_height``, under a band naming the sample
+    and the depth range its colours span, in metres."""
     import cv2
 
     h, w = sample.height, sample.width
@@ -206,7 +212,10 @@ def sample_panels(sample: Sample, tile_height: int = 160) -> np.ndarray:
         for t, n in zip(tiles, names)
     ]
     row = np.concatenate(resized, axis=1)
-    return row
+    span = depth_range_m(sample.points[..., 2], sample.valid)
+    depth = f"depth {span[0]:.2f} m (red) to {span[1]:.1f} m (blue)" if span else "no valid depth"
+    name = title or sample.meta.get("id") or sample.meta.get("dataset", "")
+    return np.concatenate([label_band(f"{name}   {depth}", row.shape[1]), row], axis=0)
 
 
 def preview_grid(manifest_path: str | Path, n: int = 8, seed: int = 0, tile_height: int = 160) -> np.ndarray:
@@ -225,8 +234,8 @@ def preview_grid(manifest_path: str | Path, n: int = 8, seed: int = 0, tile_heig
         r = resolve_root(row["root"], located) if row.get("root") else root
         reader = readers.setdefault(r, ShardReader(r))
         sample = sample_from_row(reader, row)
-        panel = sample_panels(sample, tile_height)
+        panel = sample_panels(sample, tile_height, title=str(row.get("id", "")))
         panels.append(panel)
     width = max(p.shape[1] for p in panels)
     padded = [np.pad(p, ((0, 4), (0, width - p.shape[1]), (0, 0))) for p in panels]
-    return np.concatenate(padded, axis=0)
+    return np.concatenate([label_band(PREVIEW_LEGEND, width), *padded], axis=0)

@@ -51,6 +51,15 @@ def depth_colormap(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return colorize(inv, float(lo), float(hi), mask)
 
 
+def depth_range_m(depth: np.ndarray, mask: np.ndarray) -> tuple[float, float] | None:
+    """(near, far) in metres that ``depth_colormap`` paints red and blue (its 99th and 1st percentiles of
+    inverse depth), for a legend; None when nothing is valid."""
+    if not mask.any():
+        return None
+    lo, hi = np.percentile(1.0 / np.maximum(depth[mask].astype(np.float64), 1e-6), [1, 99])
+    return float(1.0 / hi), float(1.0 / max(lo, 1e-12))
+
+
 def _thickness(scale: float, thickness: int | None) -> int:
     return max(1, round(scale)) if thickness is None else thickness
 

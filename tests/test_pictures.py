@@ -63,3 +63,23 @@ def test_prediction_grid_shows_near_in_red_like_every_depth_picture() -> None:
     for tile in (grid[:, 16:32], grid[:, 32:48]):  # GT z and predicted z
         near, far = tile[4, 1].astype(int), tile[4, 14].astype(int)
         assert near[0] > near[2] and far[2] > far[0]
+
+
+def test_the_preview_legend_names_the_depths_its_colour_ends_paint() -> None:
+    """``depth_range_m`` (the metres a preview row's title states) is where ``depth_colormap`` puts its red and
+    blue ends: a pixel at the near depth gets the turbo map's top colour, one at the far depth its bottom."""
+    depth = np.linspace(0.5, 20.0, 10_000).reshape(100, 100)
+    valid = np.ones_like(depth, bool)
+    near, far = P.depth_range_m(depth, valid)
+    assert 0.5 < near < 1.0 and 10.0 < far < 20.0
+    probe = np.array([[near, far]])
+    both = np.ones_like(probe, bool)
+    painted = P.depth_colormap(
+        np.concatenate([depth.ravel(), probe.ravel()])[None], np.ones((1, 10_002), bool)
+    )
+    top, bottom = P.colorize(np.array([[1.0, 0.0]]), 0.0, 1.0)[0]
+    assert (
+        np.abs(painted[0, -2].astype(int) - top).max() <= 8
+        and np.abs(painted[0, -1].astype(int) - bottom).max() <= 8
+    )
+    assert P.depth_range_m(probe, ~both) is None

@@ -16,6 +16,7 @@ from datakit.format import manifest as mf
 from datakit.format.shards import POINTS_RELATIVE_ERROR, write_shard
 from datakit.geometry import backproject, intrinsics_from_fov
 from datakit.inspect import preview_grid, summarize, verify
+from datakit.pictures import label_band
 from datakit.schema import Sample, SampleError
 from datakit.sources import Discovery, SampleRef, Source, register
 from tests.analytic_scene import checker_image, render
@@ -136,7 +137,8 @@ def test_convert_counts_failures_and_writes_everything(tmp_path: Path) -> None:
     assert verify(out, progress=False).ok
     assert "failures: 2" in summarize(out)
     grid = preview_grid(out, n=3, tile_height=32)
-    assert grid.ndim == 3 and grid.shape[0] == 3 * 36
+    band = label_band("x", grid.shape[1]).shape[0]  # the legend on top, and each row's title (id, depth in m)
+    assert grid.ndim == 3 and grid.shape[0] == band + 3 * (band + 32 + 4)
 
 
 def test_resume_after_interruption_matches_uninterrupted(tmp_path: Path, monkeypatch) -> None:
