@@ -74,9 +74,9 @@ def test_external_link_is_followed_only_when_asked(raw, tmp_path):
 
 def test_links_inside_src_are_read(raw, tmp_path):
     link = raw / "scenes/train_000001/rgb.png"
-    inside = raw / "shared" / "rgb_1.png"
+    inside = raw / "common" / "rgb_1.png"
     inside.parent.mkdir()
     shutil.move(link, inside)
-    link.symlink_to(Path("../../shared/rgb_1.png"))
+    link.symlink_to(Path("../../common/rgb_1.png"))
     assert _convert(raw, tmp_path / "out") == 0
     assert read_manifest(tmp_path / "out").num_rows == 3
