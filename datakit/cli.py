@@ -345,7 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("query", help="SQL (DuckDB) over the manifests, failures and exclusions under a root")
     q.add_argument(
-        "sql", metavar="SQL", help="tables: manifest, failures, excluded (each with a dataset column)"
+        "sql",
+        metavar="SQL",
+        help="tables: manifest, failures, excluded (each with dataset and folder columns)",
     )
     q.add_argument(
         "root",

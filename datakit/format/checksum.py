@@ -206,19 +206,26 @@ def check_columns(
             raise ChecksumError(location, f"in column {h.name!r}")
 
 
-def check_table(
-    location: object, table: pa.Table, full: bool, head: Callable[[], bytes] | None = None
-) -> dict[str, Any] | None:
-    """Check a decoded table (all columns when ``full``, else the ones read) against its record; return it."""
-    record = read_record(location, table.schema.metadata, head)
+def _names(location: object, schema: pa.Schema, record: dict[str, Any] | None, full: bool) -> list[str]:
+    """The schema's column names, checked against the record (all of them when ``full``); a name that is not
+    text is one line (a damaged footer)."""
     try:
-        names = table.column_names
+        names = schema.names
     except UnicodeDecodeError:
         if record is None:
             raise ValueError(f"{location}: a column name is not UTF-8 text; the file is damaged") from None
         raise ChecksumError(location, "a column name is not text") from None
     if record is not None and full and sorted(record["columns"]) != sorted(names):
         raise ChecksumError(location, "its columns are not the ones written")
+    return names
+
+
+def check_table(
+    location: object, table: pa.Table, full: bool, head: Callable[[], bytes] | None = None
+) -> dict[str, Any] | None:
+    """Check a decoded table (all columns when ``full``, else the ones read) against its record; return it."""
+    record = read_record(location, table.schema.metadata, head)
+    names = _names(location, table.schema, record, full)
     hashers = []
     for name in names:
         h = ColumnHasher(name)
@@ -230,15 +237,7 @@ def check_table(
 
 def check_schema(location: object, schema: pa.Schema, head: Callable[[], bytes] | None = None) -> None:
     """What the footer alone can show: the metadata digest and the column names against the record."""
-    record = read_record(location, schema.metadata, head)
-    try:
-        names = schema.names
-    except UnicodeDecodeError:
-        if record is None:
-            raise ValueError(f"{location}: a column name is not UTF-8 text; the file is damaged") from None
-        raise ChecksumError(location, "a column name is not text") from None
-    if record is not None and sorted(record["columns"]) != sorted(names):
-        raise ChecksumError(location, "its columns are not the ones written")
+    _names(location, schema, read_record(location, schema.metadata, head), full=True)
 
 
 def strip(meta: dict[bytes, bytes] | None) -> dict[bytes, bytes] | None:
