@@ -38,16 +38,26 @@ def _offending_link(root: Path, rel: str) -> tuple[Path, str] | None:
 
 
 def check_links(root: str | Path, refs: Iterable[SampleRef]) -> None:
-    """Raise :class:`ExternalSymlink` for the first sample file that resolves outside ``root``."""
+    """Raise :class:`ExternalSymlink` for the first sample file that resolves outside ``root``.
+
+    Each folder is resolved once and each file costs one ``lstat`` (a real path only for a file that is
+    itself a link): a dataset of millions of frames in a few thousand folders is checked at the cost of its
+    folders, not of a ``realpath`` per file."""
     root = Path(root)
     real_root = root.resolve()
+    folders: dict[Path, Path] = {}
     seen: set[str] = set()
     for ref in refs:
         for _, rel in ref.files:
             if rel in seen:
                 continue
             seen.add(rel)
-            if _inside((root / rel).resolve(), real_root):
+            path = root / rel
+            folder = folders.get(path.parent)
+            if folder is None:
+                folder = folders[path.parent] = path.parent.resolve()
+            real = path.resolve() if path.is_symlink() else folder / path.name
+            if _inside(real, real_root):
                 continue
             found = _offending_link(root, rel)
             if found is None:  # an absolute path or "..": not a link, the source's own business
