@@ -141,3 +141,24 @@ def test_no_ema_help_names_the_checkpoints_decay(capsys) -> None:
         main(["eval", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "0.9999" not in text and "optim.ema_decays[0] of the checkpoint's config" in text
+
+
+def test_a_resume_may_move_the_shard_cache_but_not_the_data(tmp_path: Path) -> None:
+    """The node-local cache is where a node keeps bytes it read, not what the run reads: a resume on another
+    node (another local disk, another size) applies it; another data source is still refused."""
+    from pointdit.train.config import check_resume, load_config
+
+    tiny = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+    saved = load_config(
+        tiny, ["data.source=a.parquet", "data.cache_dir=/ssd0/cache", "data.cache_limit=10GB"]
+    )
+    moved = load_config(tiny, ["data.source=a.parquet", "data.cache_dir=/ssd1/cache", "data.cache_limit=5GB"])
+    assert [c.name for c in check_resume(saved, moved, "RUN/config.yaml")] == [
+        "data.cache_dir",
+        "data.cache_limit",
+    ]
+    other = load_config(
+        tiny, ["data.source=b.parquet", "data.cache_dir=/ssd0/cache", "data.cache_limit=10GB"]
+    )
+    with pytest.raises(ValueError, match="data.source"):
+        check_resume(saved, other, "RUN/config.yaml")

@@ -63,6 +63,8 @@ RESUME_SAFE: frozenset[str] = frozenset(
         "log.tensorboard",
         "log.progress",
         "data.num_workers",
+        "data.cache_dir",  # node-local: another node of a resumed job has its own disk
+        "data.cache_limit",
     }
 )
 
