@@ -112,13 +112,23 @@ class DirectArray:
 
     def decode(self, k: int, data: bytes | None) -> np.ndarray:
         """Sample ``k`` from its stored chunk bytes (None: the fill value, a chunk zarr did not write)."""
+        return self.decode_payload(k, self.payload(k, data))
+
+    def payload(self, k: int, data: bytes | None) -> memoryview | None:
+        """The chunk's codec bytes, its crc32c checked and stripped (None stays None: the fill value)."""
         if data is None:
-            return np.full(self.shape[1:], self.fill_value, self.dtype)
+            return None
         buf = memoryview(data)
         if self.checksum:
             if len(buf) < 4 or _crc32c(buf[:-4]) != bytes(buf[-4:]):
                 raise ShardCorruptError(f"{self.path}: chunk {k} checksum mismatch (the shard is damaged)")
             buf = buf[:-4]
+        return buf
+
+    def decode_payload(self, k: int, buf: memoryview | None) -> np.ndarray:
+        """Sample ``k`` from its checked codec bytes (``payload``)."""
+        if buf is None:
+            return np.full(self.shape[1:], self.fill_value, self.dtype)
         try:
             if self.kind == "points":
                 return decode_points(buf, self.shape[1:], self.dtype)
@@ -127,9 +137,11 @@ class DirectArray:
             # straight into the sample's array: no intermediate bytes, and the frame's size is checked
             return zstd_decode_into(buf, np.empty(self.shape[1:], self.dtype), "zstd")
         except Exception as exc:  # noqa: BLE001 - any decoder's error: a damaged chunk
-            raise ShardCorruptError(
-                f"{self.path}: chunk {k} does not decode: {type(exc).__name__}: {exc}"
-            ) from exc
+            raise self.undecodable(k, exc) from exc
+
+    def undecodable(self, k: int, exc: Exception) -> ShardCorruptError:
+        """The error of a chunk whose checked bytes do not decode (``exc``: the decoder's)."""
+        return ShardCorruptError(f"{self.path}: chunk {k} does not decode: {type(exc).__name__}: {exc}")
 
     def close(self) -> None:
         close_key = getattr(self.store, "close_key", None)

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from datakit.format.array_passes import all_finite
+from datakit.format.fetched import FetchedSample
 from datakit.format.shard_codecs import ImageCodecSpec, zarr_codecs
 from datakit.format.shard_direct import DirectArray, ShardCorruptError, _NotDirect
 from datakit.schema import Sample
@@ -297,10 +297,28 @@ class ShardReader:
         return out
 
     def read_many(self, items: list[tuple[str, str, int]]) -> list[tuple[np.ndarray, ...] | Exception]:
-        """Several samples at once: on a store with ``read_ranges`` (an object store) every chunk of every
-        sample is fetched in one concurrent call, so a batch waits for about one round trip (read-ahead).
-        Each entry is the sample's arrays or the exception that reading it raised (one bad sample never
-        fails the others)."""
+        """Several samples at once (``fetch_many``, then each decoded whole and its points checked finite).
+        Each entry is the sample's arrays or the exception that reading it raised."""
+        out: list[Any] = []
+        for fetched in self.fetch_many(items):
+            try:
+                out.append(fetched if isinstance(fetched, Exception) else fetched.decode())
+            except Exception as exc:  # noqa: BLE001 - reported per sample
+                out.append(exc)
+        return out
+
+    def fetch(self, shard: str, group: str, index: int) -> FetchedSample:
+        """One sample's chunks, fetched and checksum-checked, not decoded (``datakit.format.fetched``)."""
+        (out,) = self.fetch_many([(shard, group, index)])
+        if isinstance(out, Exception):
+            raise out
+        return out
+
+    def fetch_many(self, items: list[tuple[str, str, int]]) -> list[FetchedSample | Exception]:
+        """Several samples' chunks at once: on a store with ``read_ranges`` (an object store) every chunk of
+        every sample is fetched in one concurrent call, so a batch waits for about one round trip
+        (read-ahead). Each entry is a ``FetchedSample`` or the exception that fetching it raised (one bad
+        sample never fails the others)."""
         results: list[Any] = [None] * len(items)
         plans: list[tuple[int, tuple[Any, ...], tuple[str, str, int], list[int | None]]] = []
         requests: list[tuple[str, int, int]] = []
@@ -328,29 +346,20 @@ class ShardReader:
                 data = None
         for j, arrs, (shard, group, index), spans in plans:
             try:
-                out = []
+                chunks: list[Any] = []
                 for a, r in zip(arrs, spans):
                     if r == -1:
-                        out.append(np.asarray(a[index]))
+                        chunks.append(np.asarray(a[index]))
                     elif r is None:
-                        out.append(a.decode(index, None))
-                    elif data is not None:
-                        out.append(a.decode(index, data[r]))
+                        chunks.append(None)
                     else:
-                        out.append(a.decode(index, self.store.read_range(*requests[r])))
-                results[j] = self._checked(shard, group, index, tuple(out))
+                        raw = data[r] if data is not None else self.store.read_range(*requests[r])
+                        chunks.append(a.payload(index, raw))
+                where = f"{self._url(shard)}[{group}][{index}]"
+                results[j] = FetchedSample(where, arrs, index, chunks)
             except Exception as exc:  # noqa: BLE001 - reported per sample
                 results[j] = exc
         return results
-
-    def _checked(self, shard: str, group: str, index: int, arrs: tuple) -> tuple:
-        points = arrs[1]
-        if not all_finite(points):
-            bad = int((~np.isfinite(points)).any(axis=-1).sum())
-            raise ShardCorruptError(
-                f"{self._url(shard)}[{group}][{index}]: {bad} points decode to non-finite values (damaged shard)"
-            )
-        return arrs
 
     def read_arrays(self, shard: str, group: str, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(image uint8 HxWx3, points float32 HxWx3, mask uint8 HxW)."""
@@ -394,6 +403,9 @@ class ShardCache:
         self, root: str, shard: str, group: str, index: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.reader(root).read(shard, group, index)
+
+    def fetch(self, root: str, shard: str, group: str, index: int) -> FetchedSample:
+        return self.reader(root).fetch(shard, group, index)
 
 
 # --- samples from manifest rows ---------------------------------------------------------------------------
