@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import torch
 
 from datakit.format import shards as sh
 from datakit.format.manifest import manifest_row, write_manifest
@@ -205,21 +206,31 @@ def test_byte_flips_inside_chunks_are_all_caught(tmp_path: Path, caplog) -> None
 
 def test_non_finite_points_are_a_bad_sample(tmp_path: Path) -> None:
     good = coord_sample("n", 0)
-    bad = coord_sample("n", 1)
-    points = bad.points.copy()
-    points[5, 5] = np.nan  # written without validation: what a bit flip before format 2 could produce
-    bad = Sample(bad.image, points, bad.valid, bad.sky, None, bad.meta)
-    stored = write_shard(tmp_path, "shard_00000", [good, bad, coord_sample("n", 2)])
-    write_manifest(tmp_path, [manifest_row(s, st) for s, st in zip([good, bad, good], stored)], "n", "t")
-    with pytest.raises(ShardCorruptError, match="non-finite"):
-        ShardReader(tmp_path).read(SHARD, "r24x40", 1)  # float32 (the writer keeps NaN out of float16)
-    write_v1_shard(tmp_path, "v1", [good, bad])  # format 1 forced float16: a NaN there is float16 too
+
+    def with_nan(i: int, at: tuple[int, int]) -> Sample:
+        s = coord_sample("n", i)
+        points = s.points.copy()
+        points[at] = np.nan  # written without validation: what a bit flip before format 2 could produce
+        return Sample(s.image, points, s.valid, s.sky, None, s.meta)
+
+    # at 16 the centre window of a 24x40 sample keeps source rows and columns 8 + (0, 2, 3, 5, 6, ...)
+    kept, unkept = with_nan(1, (5, 13)), with_nan(3, (5, 5))
+    samples = [good, kept, coord_sample("n", 2), unkept]
+    stored = write_shard(tmp_path, "shard_00000", samples)
+    write_manifest(tmp_path, [manifest_row(s, st) for s, st in zip(samples, stored)], "n", "t")
+    for k in (1, 3):  # read whole, either is refused
+        with pytest.raises(ShardCorruptError, match="1 points decode to non-finite"):
+            ShardReader(tmp_path).read(SHARD, "r24x40", k)  # float32 (the writer keeps NaN out of float16)
+    write_v1_shard(tmp_path, "v1", [good, kept])  # format 1 forced float16: a NaN there is float16 too
     with pytest.raises(ShardCorruptError, match="1 points decode to non-finite"):
         ShardReader(tmp_path).read("shards/v1.zarr", "r24x40", 1)
-    stream = PointMapStream(tmp_path, 16, batch_size=3, train=False)
+    # the stream decodes only the pixels its window keeps: the kept NaN skips its sample, the other NaN
+    # never reaches the batch, which holds only finite points
+    stream = PointMapStream(tmp_path, 16, batch_size=4, train=False)
     (batch,) = list(stream)
-    assert len(batch["id"]) == 2 and stream.skipped == 1
-    assert not verify(tmp_path, progress=False).ok
+    assert [i.rsplit("/", 1)[1] for i in batch["id"]] == ["00000", "00002", "00003"] and stream.skipped == 1
+    assert torch.isfinite(batch["points"]).all()
+    assert not verify(tmp_path, progress=False).ok  # verify decodes every sample whole
 
 
 def test_fill_value_samples_convert_verify_and_stream(tmp_path: Path) -> None:

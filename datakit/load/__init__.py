@@ -5,7 +5,8 @@ Owns ``stream`` (``PointMapStream`` and its DataLoader), ``batching`` (a batch o
 read-only mapping that DataLoader workers share), ``cached_shards`` (the reader
 through a node-local shard cache), ``sequence`` (position -> row,
 a pure function), ``prefetch`` (read-ahead), ``augment`` (the paper's augmentations: geometry and the
-draws), ``photometric`` (the image-only ops, one sample's draws applied), ``mixture`` (mixture
+draws), ``windowed`` (a sample augmented straight from its fetched chunks, decoding only its window),
+``area_resize`` (OpenCV's area downscale, bit for bit, compiled), ``photometric`` (the image-only ops, one sample's draws applied), ``mixture`` (mixture
 specs and parquets) and ``samples`` (a manifest's samples read back one by one).
 May import: ``datakit.format``, ``datakit.store`` and the shared top modules. Used through the ``datakit``
 face by ``pointdit`` and the pipelines.

@@ -34,6 +34,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from datakit.load.area_resize import area_resize
 from datakit.load.photometric import (
     PHOTO_COLUMNS,
     PhotoDraw,
@@ -266,12 +267,10 @@ def apply_window(
         mask[t : t + s, x0 : x0 + s],
     )
     if s != size:
-        interp = _DOWNSCALE[cfg.downscale_interpolation] if s > size else _UPSCALE[cfg.upscale_interpolation]
-        img = cv2.resize(img, (size, size), interpolation=interp)
+        img = resample_image(img, win, size, cfg)
         pts = cv2.resize(pts, (size, size), interpolation=NEAREST)
         msk = cv2.resize(msk, (size, size), interpolation=NEAREST)
         if win.flip:  # in place: the resized arrays are already ours
-            cv2.flip(img, 1, dst=img)
             cv2.flip(pts, 1, dst=pts)
             cv2.flip(msk, 1, dst=msk)
     elif win.flip:
@@ -282,6 +281,25 @@ def apply_window(
     if win.flip:
         _negate_x(pts)
     return img, pts.view(points.dtype), msk
+
+
+def resample_image(img: np.ndarray, win: Window, size: int, cfg: AugmentConfig) -> np.ndarray:
+    """The image's window ``img`` (side x side) resampled to S x S and mirrored if ``win.flip``: a new array.
+
+    Area when downscaling (OpenCV's ``INTER_AREA``, bit for bit, by ``datakit.load.area_resize``: 0.6x of
+    OpenCV's time at 720 -> 512), linear or cubic when upscaling (``cfg``)."""
+    if win.side == size:
+        return cv2.flip(img, 1) if win.flip else img.copy()
+    interp = (
+        _DOWNSCALE[cfg.downscale_interpolation] if win.side > size else _UPSCALE[cfg.upscale_interpolation]
+    )
+    if interp == cv2.INTER_AREA:
+        out = area_resize(img, size, size)
+    else:
+        out = cv2.resize(img, (size, size), interpolation=interp)
+    if win.flip:
+        cv2.flip(out, 1, dst=out)
+    return out
 
 
 # --- photometric --------------------------------------------------------------------------------------------------
@@ -383,6 +401,24 @@ def augment_into(
         )
     win = plan_window(h, w, size, cfg, rng)
     img, pts, msk = apply_window(image, points, mask, win, size, cfg, copy=False)
+    image_into(img, cfg, rng, out_image, photo_row)
+    if out_points.dtype == pts.dtype:
+        cv2.split(_bits(pts), list(_bits(out_points)))
+    else:
+        np.copyto(out_points, pts.transpose(2, 0, 1))  # a widening cast (float16 -> float32): exact
+    np.copyto(out_mask, msk)
+    return win
+
+
+def image_into(
+    img: np.ndarray,
+    cfg: AugmentConfig,
+    rng: np.random.Generator | None,
+    out_image: np.ndarray,
+    photo_row: np.ndarray | None = None,
+) -> None:
+    """The photometry of one resampled S x S image (drawn after its window, from the same generator), split
+    into its (3,S,S) batch slot; with ``photo_row`` the draws are written there instead (``augment_into``)."""
     if photo_row is not None:
         photo_row[:] = 0.0
     if rng is not None:
@@ -393,12 +429,6 @@ def augment_into(
             draw.to_row(photo_row)
     # a native crop is a strided view: cv2.split copies it slowly (0.22 ms at 512), a contiguous copy first is 5x faster
     cv2.split(img if img.flags.c_contiguous else np.ascontiguousarray(img), list(out_image))
-    if out_points.dtype == pts.dtype:
-        cv2.split(_bits(pts), list(_bits(out_points)))
-    else:
-        np.copyto(out_points, pts.transpose(2, 0, 1))  # a widening cast (float16 -> float32): exact
-    np.copyto(out_mask, msk)
-    return win
 
 
 __all__ = [
@@ -422,6 +452,8 @@ __all__ = [
     "augment",
     "augment_into",
     "apply_window",
+    "image_into",
+    "resample_image",
     "plan_window",
     "photometric",
     "sample_rng",

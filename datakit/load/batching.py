@@ -29,9 +29,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from datakit.format.fetched import FetchedSample
 from datakit.format.shards import MASK_SKY, MASK_VALID
-from datakit.load.augment import PHOTO_COLUMNS, AugmentConfig, augment_into, sample_rng
+from datakit.load.augment import PHOTO_COLUMNS, AugmentConfig, sample_rng
 from datakit.load.row_index import RowIndex
+from datakit.load.windowed import decode_window_into, finish_image_into, plan_fetched
 
 # skips are the stream's to report: they are logged under its name, where users' log filters look for them
 log = logging.getLogger("datakit.load.stream")
@@ -53,6 +55,21 @@ def check_stored(arrays: Arrays, height: int, width: int) -> Arrays:
             "contract takes uint8 image and mask and float16 or float32 points"
         )
     return image, points, mask
+
+
+def check_fetched(fetched: FetchedSample, height: int, width: int) -> FetchedSample:
+    """A fetched row's stored shapes and dtypes (read from the arrays, nothing decoded), checked as
+    ``check_stored`` checks decoded arrays."""
+    (ish, psh, msh), (idt, pdt, mdt) = fetched.shapes, fetched.dtypes
+    h, w = int(height), int(width)
+    if ish != (h, w, 3) or psh != (h, w, 3) or msh != (h, w):
+        raise ValueError(f"stored shapes {ish} {psh} {msh}, manifest says {h}x{w}")
+    if idt != np.uint8 or mdt != np.uint8 or pdt not in POINT_DTYPES:
+        raise ValueError(
+            f"stored dtypes image {idt}, points {pdt}, mask {mdt}; the batch "
+            "contract takes uint8 image and mask and float16 or float32 points"
+        )
+    return fetched
 
 
 # --- read or substitute ---------------------------------------------------------------------------------------
@@ -136,7 +153,11 @@ def assemble_batch(
 ) -> dict[str, Any]:
     """The contract's tensors, ids and datasets for positions ``start``, ``start + 1``, ... (rows ``row_numbers``).
 
-    ``read(position, row)`` returns (row read, arrays) or raises ``Unreadable`` (the sample is dropped);
+    ``read(position, row, decode)`` fetches a row (``FetchedSample``) and returns (row read, ``decode(row,
+    fetched)``), substituting another row when either fails, or raises ``Unreadable`` (the sample is
+    dropped). ``decode`` plans the window, writes the kept points and mask into the batch and returns the
+    image's window (``datakit.load.windowed``: only what the window keeps is decoded); the image is then
+    resampled and its photometry drawn, the same values ``augment_into`` gives for the decoded arrays;
     ``seed``: the augmentation draws ``sample_rng(seed, position, id)`` (None: no random augmentation);
     ``shared``: allocate in shared memory (inside a DataLoader worker); ``photometric_on_device``: ship each
     sample's photometric draws as ``photometric`` (B, len(PHOTO_COLUMNS)) float64 instead of applying them
@@ -152,20 +173,26 @@ def assemble_batch(
     keep = np.ones(n, bool)
     for j, row in enumerate(row_numbers):
         g = start + j
+
+        def decode(row: int, fetched: FetchedSample, j: int = j, g: int = g) -> tuple[Any, ...]:
+            # inside the read's substitution loop: a damaged chunk or a non-finite kept point is a skip
+            nonlocal points_t
+            if fetched.dtypes[1] != np.float16 and points_t.dtype == torch.float16:
+                # a float32-stored sample: the whole batch goes float32 (the samples so far widen exactly)
+                points_t = batch_tensor((n, 3, size, size), torch.float32, shared).copy_(points_t)
+            sid = rows.sample_id(row)
+            rng = sample_rng(seed, g, sid) if seed is not None else None
+            win = plan_fetched(fetched, size, augment, rng)
+            image = decode_window_into(fetched, win, size, points_t[j].numpy(), msk[j])
+            return sid, rng, win, image
+
         try:
-            row, (image, points, mask) = read(g, int(row))
+            row, (sid, rng, win, image) = read(g, int(row), decode)
         except Unreadable:
             keep[j] = False  # evaluation never substitutes: the sample is dropped from its batch
             continue
-        if points.dtype != np.float16 and points_t.dtype == torch.float16:
-            # a float32-stored sample: the whole batch goes float32 (the samples so far widen exactly)
-            points_t = batch_tensor((n, 3, size, size), torch.float32, shared).copy_(points_t)
-        sid = rows.sample_id(row)
-        rng = sample_rng(seed, g, sid) if seed is not None else None
         photo_row = None if photo_t is None else photo_t[j].numpy()
-        augment_into(
-            image, points, mask, augment, rng, image_t[j].numpy(), points_t[j].numpy(), msk[j], photo_row
-        )
+        finish_image_into(image, win, size, augment, rng, image_t[j].numpy(), photo_row)
         ids.append(sid)
         datasets.append(rows.comps[rows.comp_code[row]])
     if not keep.all():
@@ -217,6 +244,7 @@ __all__ = [
     "Unreadable",
     "assemble_batch",
     "batch_tensor",
+    "check_fetched",
     "check_stored",
     "mask_bit",
     "read_or_substitute",

@@ -15,11 +15,17 @@ any other unreadable sample.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import TypeVar
+
 import numpy as np
 
+from datakit.format.fetched import FetchedSample
 from datakit.format.shards import ShardCache, ShardReader
 from datakit.store.cache import CachedStore, NodeCache
 from datakit.store.core import check_key, is_url, open_store
+
+T = TypeVar("T")
 
 
 class CachedShardCache(ShardCache):
@@ -41,9 +47,17 @@ class CachedShardCache(ShardCache):
     def read(
         self, root: str, shard: str, group: str, index: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._once_more_if_damaged(root, lambda r: r.read(shard, group, index), shard)
+
+    def fetch(self, root: str, shard: str, group: str, index: int) -> FetchedSample:
+        return self._once_more_if_damaged(root, lambda r: r.fetch(shard, group, index), shard)
+
+    def _once_more_if_damaged(self, root: str, op: Callable[[ShardReader], T], shard: str) -> T:
+        """``op(reader)``; if it fails as damaged data from a cached root, drop the shard's cached entries and
+        run it once more through a fresh reader."""
         reader = self.reader(root)
         try:
-            return reader.read(shard, group, index)
+            return op(reader)
         except ValueError:  # damaged bytes (ShardCorruptError, undecodable metadata); not a store error
             store = reader.store
             if not isinstance(store, CachedStore):
@@ -52,4 +66,4 @@ class CachedShardCache(ShardCache):
             with self._lock:
                 if self._readers.get(root) is reader:  # other threads may have replaced it already
                     self._readers[root] = self._new_reader(root)
-            return self.reader(root).read(shard, group, index)
+            return op(self.reader(root))

@@ -46,9 +46,12 @@ rank may be short, and ranks may differ by one batch.
 
 Reading. Shards are opened lazily inside each worker process (re-opened after a fork, never in
 ``__init__``) by ``datakit.format.shards``' one reader (``ShardCache``: a ``ShardReader`` per dataset root; one
-ranged read, a checksum and one decode per array). A checksum mismatch or non-finite points raise there,
-so such a sample is skipped like any other unreadable one. With ``prefetch`` > 0 a worker reads its next
-batches' rows ahead in a small thread pool (``datakit.load.prefetch``), which changes nothing in what is read.
+ranged read and a checksum per array: ``fetch``). Then only what the sample's window keeps is decoded
+(``datakit.load.windowed``: the points and mask at the kept pixels, the image's window), the same values the
+whole sample would give. A checksum mismatch, an undecodable chunk or a non-finite point among those kept
+raises there, so such a sample is skipped like any other unreadable one (``datakit verify`` decodes every
+sample whole). With ``prefetch`` > 0 a worker fetches its next batches' rows ahead in a small thread pool
+(``datakit.load.prefetch``), which changes nothing in what is read.
 With ``cache_dir`` shards on an object store are kept in a node-local cache shared by every worker and rank
 (``datakit.store.cache``, at most ``cache_limit`` bytes, least recently used evicted; a damaged entry is
 refetched: ``datakit.load.cached_shards``), which changes nothing in what is read either.
@@ -57,23 +60,26 @@ refetched: ``datakit.load.cached_shards``), which changes nothing in what is rea
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from datakit.format.fetched import FetchedSample
 from datakit.format.shards import MASK_SKY, MASK_VALID, DirectArray, ShardCache  # noqa: F401 - re-exported
 from datakit.load.augment import DEFAULT_TRAIN_PRESET, AugmentConfig
-from datakit.load.batching import Skips, assemble_batch, check_stored, read_or_substitute
+from datakit.load.batching import Skips, assemble_batch, check_fetched, check_stored, read_or_substitute
 from datakit.load.cached_shards import CachedShardCache
 from datakit.load.prefetch import ReadAhead
 from datakit.load.row_index import RowIndex, load_rows
 from datakit.load.sequence import DRAW_BLOCK, SEQUENCE_VERSION, Sequence
 from datakit.store.cache import NodeCache, parse_byte_size
+
+T = TypeVar("T")
 
 
 class PointMapStream(IterableDataset):
@@ -325,13 +331,18 @@ class PointMapStream(IterableDataset):
             s += nworkers
 
     def read_row(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The stored arrays of one row (read ahead, if it was), checked against the manifest's size."""
-        ahead = self._ahead if self.prefetch else None
-        arrays = ahead.get(row) if ahead is not None else self._read_stored(row)
-        return check_stored(arrays, self.rows.height[row], self.rows.width[row])
+        """The stored arrays of one row, decoded whole and checked against the manifest's size."""
+        return check_stored(self.fetch_row(row).decode(), self.rows.height[row], self.rows.width[row])
 
-    def _read_stored(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self._reader().read(*self.rows.location(row))
+    def fetch_row(self, row: int) -> FetchedSample:
+        """One row's chunks (fetched ahead, if they were), checksum-checked, their shapes and dtypes checked
+        against the manifest; nothing decoded."""
+        ahead = self._ahead if self.prefetch else None
+        fetched = ahead.get(row) if ahead is not None else self._fetch_stored(row)
+        return check_fetched(fetched, self.rows.height[row], self.rows.width[row])
+
+    def _fetch_stored(self, row: int) -> FetchedSample:
+        return self._reader().fetch(*self.rows.location(row))
 
     def _schedule_ahead(self, step: int, stride: int, end: int | None) -> None:
         """Start reading the rows of this worker's batches ``step`` .. ``step + prefetch * stride``."""
@@ -339,7 +350,7 @@ class PointMapStream(IterableDataset):
             return
         if self._ahead is None or self._ahead._pid not in (-1, os.getpid()):
             window = max(256, 4 * (self.prefetch + 1) * self.batch_size)
-            self._ahead = ReadAhead(self._read_stored, threads=min(16, 2 * self.batch_size), window=window)
+            self._ahead = ReadAhead(self._fetch_stored, threads=min(16, 2 * self.batch_size), window=window)
         seq = self.sequence()
         for k in range(self.prefetch + 1):
             t = step + k * stride
@@ -348,11 +359,14 @@ class PointMapStream(IterableDataset):
             start, n = self.batch_positions(t)
             self._ahead.schedule(zip(range(start, start + n), seq.rows_at(start, n).tolist()))
 
-    def _read_or_substitute(self, position: int, row: int) -> tuple[int, tuple]:
-        """Training replaces an unreadable row (``Sequence.substitute``); evaluation drops it."""
+    def _read_or_substitute(
+        self, position: int, row: int, decode: Callable[[int, FetchedSample], T]
+    ) -> tuple[int, T]:
+        """(row, ``decode(row, fetched)``) for ``position``: training replaces a row that cannot be fetched or
+        decoded (``Sequence.substitute``); evaluation drops it."""
         substitute = None if self.mode == "sequential" else self.sequence().substitute
         return read_or_substitute(
-            self.read_row,
+            lambda r: decode(r, self.fetch_row(r)),
             self.rows,
             position,
             row,
