@@ -165,3 +165,21 @@ def test_fill_value_chunks_window_as_zeros(tmp_path: Path) -> None:
         ShardReader(ds), "shards/shard_00000.zarr", "r24x40", 0, (0, 8, 24, 16, True)
     )
     assert not img.any() and not msk.any() and np.isfinite(pts).all()
+
+
+@pytest.mark.parametrize("field", [4, 12])  # Blosc's decoded size, its compressed size
+def test_a_forged_blosc_header_is_refused_before_blosc_reads_it(field: int) -> None:
+    """Blosc trusts its header's sizes as the buffer's bounds: a chunk whose checksum matches (a hostile
+    writer's) but whose header lies must not reach it, whole or by window."""
+    import struct
+
+    from datakit.format.shard_codecs import _PM_HEADER
+
+    buf = bytearray(encode_points(_points(45, 64, "float16")[None]))
+    first = _PM_HEADER.size + 4 * (64 + 45) + 4  # the first plane's Blosc header
+    struct.pack_into("<I", buf, first + field, 10**8)
+    f16 = np.dtype("float16")
+    with pytest.raises(ChunkDecodeError, match="plane"):
+        decode_points(bytes(buf), (1, 45, 64, 3), f16)
+    with pytest.raises(ChunkDecodeError, match="plane"):
+        decode_points_window(bytes(buf), (1, 45, 64, 3), f16, 0, 0, 45, 32, False, np.empty((3, 32, 32), f16))

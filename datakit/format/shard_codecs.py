@@ -203,11 +203,17 @@ def _decode_streams(buf: memoryview, pos: int, planes: np.ndarray, h: int, w: in
             raise ChunkDecodeError(f"{POINTMAP_CODEC}: chunk of {len(buf)} bytes ends inside plane {i}")
         (n,) = struct.unpack_from("<I", buf, pos)
         pos += 4
-        # Blosc's 16-byte header holds the decoded size (uint32 LE at byte 4): check before decoding into ``arr``
-        nbytes = struct.unpack_from("<I", buf, pos + 4)[0] if n >= 16 and pos + n <= len(buf) else -1
+        # Blosc's 16-byte header holds the decoded size (uint32 LE at byte 4) and its own compressed size (at
+        # byte 12), which Blosc trusts as the buffer's end: both are checked before decoding into ``planes[i]``
+        ok = n >= 16 and pos + n <= len(buf)
+        nbytes, cbytes = struct.unpack_from("<III", buf, pos + 4)[::2] if ok else (-1, -1)
         if nbytes != h * w * itemsize:
             raise ChunkDecodeError(
                 f"{POINTMAP_CODEC}: a plane holds {nbytes} bytes, expected {h * w * itemsize}"
+            )
+        if cbytes != n:
+            raise ChunkDecodeError(
+                f"{POINTMAP_CODEC}: plane {i}'s stream says it is {cbytes} bytes long, its chunk gives it {n}"
             )
         blosc.decode(buf[pos : pos + n], out=planes[i])
         pos += n
