@@ -6,7 +6,8 @@ the same algorithm (OpenCV's ``resizeArea_``: per source pixel a float32 weight 
 from ``computeResizeAreaTab``, a horizontal then a vertical weighted sum in float32, rounded half to even
 and saturated) with the same operations in the same order, so every output byte is OpenCV's; it is faster
 because each output pixel's two or three horizontal taps are unrolled (a tap of weight 0 adds an exact 0)
-and each source row's horizontal sums are made once, not once per output row it overlaps (1.4 ms).
+and each source row's horizontal sums are made once, not once per output row it overlaps (1.4 ms alone,
+about 1.9 inside the loader where the caches are shared with the decoders).
 
 OpenCV takes another algorithm for integer scale factors (``resizeAreaFast_``): those go to ``cv2.resize``,
 as does everything when a once-per-process check finds this OpenCV's result differs on a probe image (a
@@ -73,8 +74,18 @@ def _y_tab(ssize: int, dsize: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 @nb.njit(**_JIT)
 def _row_sums(src_row: np.ndarray, index: np.ndarray, weight: np.ndarray, buf: np.ndarray) -> None:
     """One source row's horizontal weighted sums per output pixel and channel (OpenCV's order: first tap,
-    then each further tap added)."""
+    then each further tap added). Two- and three-tap tables (every downscale by less than 2x and 3x) run as
+    one unrolled loop per channel, which vectorises; any other as a loop over the taps."""
     n, dw = index.shape
+    if n == 2 or n == 3:
+        for c in range(3):
+            for d in range(dw):
+                b = np.float32(src_row[index[0, d] + c]) * weight[0, d]
+                b = b + np.float32(src_row[index[1, d] + c]) * weight[1, d]
+                if n == 3:
+                    b = b + np.float32(src_row[index[2, d] + c]) * weight[2, d]
+                buf[3 * d + c] = b
+        return
     for d in range(dw):
         i, a = index[0, d], weight[0, d]
         b0 = np.float32(src_row[i]) * a
