@@ -5,7 +5,9 @@ OmniWorld-Game / Synscapes) it times, side by side in one run:
 
 * per process (this process = one DataLoader worker, one thread; CPU time of this process, so other load
   on a shared machine costs less accuracy than wall time would):
-  - floor: bare shard reads (image, points, mask of the same rows, decode only);
+  - floor: bare shard reads (image, points, mask of the same rows, every pixel decoded: ``ShardCache.read``);
+    the loader decodes only what each sample's window keeps (``datakit.load.windowed``), so its rows may
+    beat this floor;
   - for reference, the same reads through zarr's API (``ShardCache(direct=False)``);
   - no augmentation: ``PointMapStream`` with the evaluation transform (shorter side to S, centre crop) and
     batch assembly in the contract's layout (uint8 image, float16 points);

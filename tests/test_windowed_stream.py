@@ -77,3 +77,22 @@ def test_windowed_batches_are_augment_into_of_the_whole_samples(
         if on_device:
             assert np.array_equal(batch["photometric"].numpy(), ref["photometric"])
     assert dtypes == {torch.float16, torch.float32}  # both kinds of batch were compared
+
+
+@pytest.mark.parametrize("preset", ["stage2", "stage1"])
+def test_read_ahead_predecodes_and_serves_a_row_twice_unchanged(mixed: Path, preset: str) -> None:
+    """Read-ahead threads decode what no window changes (``FetchedSample.predecode``) and serve a row drawn at
+    two positions from one fetch: the batches are those of the stream without read-ahead."""
+
+    def batches(prefetch: int) -> tuple[list[dict], PointMapStream]:
+        s = PointMapStream(mixed, 32, seed=5, augment=preset, batch_size=4, steps=8, prefetch=prefetch)
+        return list(s), s
+
+    plain, _ = batches(0)
+    ahead, stream = batches(2)
+    rows = [int(r) for t in range(8) for r in stream.sequence().rows_at(*stream.batch_positions(t))]
+    assert len(rows) > len(set(rows))  # some rows are drawn at several positions (12 rows, 32 draws)
+    assert stream._ahead is not None and stream._ahead.hits > 0
+    for a, b in zip(plain, ahead, strict=True):
+        for key in ("image", "points", "valid", "sky"):
+            assert torch.equal(a[key], b[key]), key

@@ -21,9 +21,11 @@ import numpy as np
 from datakit.format.array_passes import all_finite
 from datakit.format.shard_direct import DirectArray, ShardCorruptError
 from datakit.format.window_decode import (
+    PointResiduals,
     check_window,
     decode_image_window,
     decode_points_window,
+    point_residuals,
     resample_plane,
     window_of,
 )
@@ -37,6 +39,23 @@ class FetchedSample:
 
     def __init__(self, where: str, arrays: tuple[Any, Any, Any], index: int, chunks: list[Any]) -> None:
         self.where, self.arrays, self.index, self.chunks = where, arrays, int(index), chunks
+        self._image: np.ndarray | None = None  # set by predecode
+        self._residuals: PointResiduals | None = None
+        self._mask: np.ndarray | None = None
+
+    def predecode(self) -> FetchedSample:
+        """Decode now what no window changes (read-ahead threads call it, so that decoding overlaps the
+        batch's work as it did when they decoded whole samples): the image and the mask whole, the points'
+        entropy stage with z's bits. Windows of it then read these, never change them (a row fetched ahead
+        once may serve two positions). Damage raises here, as it would when decoding."""
+        self._image, self._mask = self._whole(0), self._whole(2)
+        a, c = self.arrays[1], self.chunks[1]
+        if isinstance(a, DirectArray) and a.kind == "points" and c is not None:
+            try:
+                self._residuals = point_residuals(c, a.shape[1:], a.dtype, decode_z=True)
+            except ValueError as exc:
+                raise a.undecodable(self.index, exc) from exc
+        return self
 
     @property
     def shapes(self) -> tuple[tuple[int, ...], ...]:
@@ -63,6 +82,8 @@ class FetchedSample:
     def image_window(self, top: int, left: int, height: int, width: int) -> np.ndarray:
         """The image's (height, width, 3) window at (top, left), C-contiguous."""
         a, c = self.arrays[0], self.chunks[0]
+        if self._image is not None:
+            return window_of(self._image, top, left, height, width)
         if isinstance(a, DirectArray) and a.kind == "image" and c is not None:
             try:
                 return decode_image_window(c, a.shape[1:], top, left, height, width)
@@ -76,8 +97,9 @@ class FetchedSample:
         non-finite point among them is a ``ShardCorruptError``."""
         a, c = self.arrays[1], self.chunks[1]
         if isinstance(a, DirectArray) and a.kind == "points" and c is not None:
+            source = self._residuals if self._residuals is not None else c
             try:
-                decode_points_window(c, a.shape[1:], a.dtype, top, left, side, size, flip, out)
+                decode_points_window(source, a.shape[1:], a.dtype, top, left, side, size, flip, out)
             except ValueError as exc:
                 if "non-finite" in str(exc):
                     raise ShardCorruptError(f"{self.where}: {exc} (damaged shard)") from exc
@@ -95,8 +117,7 @@ class FetchedSample:
 
     def mask_window(self, top: int, left: int, side: int, size: int, flip: bool, out: np.ndarray) -> None:
         """``out`` (S, S) uint8 = the mask byte of the window, resampled and mirrored as ``points_window``."""
-        a, c = self.arrays[2], self.chunks[2]
-        mask = a.decode_payload(self.index, c) if isinstance(a, DirectArray) else np.asarray(c)
+        mask = self._mask if self._mask is not None else self._whole(2)
         check_window(*mask.shape, top, left, side, side)
         resample_plane(mask[top : top + side, left : left + side], size, flip, out)
 

@@ -17,6 +17,7 @@ first (the tests compare them). ``decode_image_window`` decodes the image's wind
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
@@ -70,8 +71,42 @@ def resample_plane(win: np.ndarray, size: int, flip: bool, out: np.ndarray) -> N
         cv2.flip(out, 1, dst=out)
 
 
+@dataclass
+class PointResiduals:
+    """A point chunk after its entropy decoding: the ratio vectors and the three residual planes (3, H, W),
+    z's decoded to bits already when ``z_decoded`` (else its rows are decoded in place, as needed)."""
+
+    rx: np.ndarray
+    ry: np.ndarray
+    planes: np.ndarray
+    z_decoded: bool
+
+    @property
+    def itemsize(self) -> int:
+        return self.planes.dtype.itemsize
+
+
+def point_residuals(
+    buf: bytes | memoryview, shape: tuple[int, ...], dtype: np.dtype, decode_z: bool = False
+) -> PointResiduals:
+    """The window-independent part of decoding a ``datakit.pointmap`` chunk (the loader's read-ahead threads
+    do it): Blosc, and with ``decode_z`` z's zig-zag and running sums over the whole plane."""
+    from datakit.format.kernels import unzigzag_rows_cumsum
+
+    dtype = np.dtype(dtype)
+    buf = memoryview(buf)
+    h, w, itemsize, pos = _pm_header(buf, shape, dtype)
+    rx = np.frombuffer(buf, "<f4", w, pos)
+    ry = np.frombuffer(buf, "<f4", h, pos + 4 * w)
+    planes = np.empty((3, h, w), _UINT[itemsize])
+    _decode_streams(buf, pos + 4 * (w + h), planes, h, w, itemsize)
+    if decode_z:
+        unzigzag_rows_cumsum(planes[2])
+    return PointResiduals(rx, ry, planes, decode_z)
+
+
 def decode_points_window(
-    buf: bytes | memoryview,
+    buf: bytes | memoryview | PointResiduals,
     shape: tuple[int, ...],
     dtype: np.dtype,
     top: int,
@@ -81,32 +116,33 @@ def decode_points_window(
     flip: bool,
     out: np.ndarray,
 ) -> np.ndarray:
-    """The points of a ``datakit.pointmap`` chunk in the side x side window at (top, left), resampled to
-    size x size by nearest neighbour and mirrored with X negated if ``flip``, into ``out`` (3, S, S) of the
-    stored ``dtype``, channels first. Raises ``ChunkDecodeError`` for a chunk that is not ours or a
-    non-finite point among the S x S."""
+    """The points of a ``datakit.pointmap`` chunk (or of its ``point_residuals``, which are not changed) in
+    the side x side window at (top, left), resampled to size x size by nearest neighbour and mirrored with X
+    negated if ``flip``, into ``out`` (3, S, S) of the stored ``dtype``, channels first. Raises
+    ``ChunkDecodeError`` for a chunk that is not ours or a non-finite point among the S x S."""
     from datakit.format.window_kernels import _unzigzag_cumsum_rows
 
     dtype = np.dtype(dtype)
-    buf = memoryview(buf)
-    h, w, itemsize, pos = _pm_header(buf, shape, dtype)
+    res = buf if isinstance(buf, PointResiduals) else point_residuals(buf, shape, dtype)
+    h, w = res.planes.shape[1:]
+    itemsize = res.itemsize
+    if itemsize != dtype.itemsize or (h, w) != tuple(shape[-3:-1]):
+        raise ChunkDecodeError(f"{POINTMAP_CODEC}: residuals {res.planes.shape} do not match {shape} {dtype}")
     check_window(h, w, top, left, side, side)
     ut = _UINT[itemsize]
     if out.shape != (3, size, size) or out.dtype.itemsize != itemsize or not out.flags.c_contiguous:
         raise ValueError(
             f"out must be C-contiguous (3, {size}, {size}) of {dtype}, got {out.shape} {out.dtype}"
         )
-    rx = np.frombuffer(buf, "<f4", w, pos)
-    ry = np.frombuffer(buf, "<f4", h, pos + 4 * w)
-    planes = np.empty((3, h, w), ut)
-    _decode_streams(buf, pos + 4 * (w + h), planes, h, w, itemsize)
     idx = nearest_index(side, size)
     rows, cols = top + idx, left + idx
-    _unzigzag_cumsum_rows(planes[2], np.unique(rows), left + side)  # z's bits, on the kept rows
+    planes = res.planes
+    if not res.z_decoded:  # our own planes: z's bits on the kept rows only, in place
+        _unzigzag_cumsum_rows(planes[2], np.unique(rows), left + side)
     bits = out.view(ut)
     for p in range(3):
         resample_plane(planes[p, top : top + side, left : left + side], size, flip, bits[p])
-    _add_predictions(bits, rx[cols[::-1] if flip else cols], ry[rows], itemsize)
+    _add_predictions(bits, res.rx[cols[::-1] if flip else cols], res.ry[rows], itemsize)
     finite = all_finite(out.view(np.float16 if itemsize == 2 else np.float32))
     if not finite:
         view = out.view(np.float16 if itemsize == 2 else np.float32)
@@ -160,4 +196,12 @@ def window_of(img: np.ndarray, top: int, left: int, height: int, width: int) -> 
     return np.ascontiguousarray(img[top : top + height, left : left + width])
 
 
-__all__ = ["decode_image_window", "decode_points_window", "nearest_index", "resample_plane", "window_of"]
+__all__ = [
+    "PointResiduals",
+    "decode_image_window",
+    "decode_points_window",
+    "nearest_index",
+    "point_residuals",
+    "resample_plane",
+    "window_of",
+]

@@ -3,9 +3,10 @@
 Why: from an object store one sample is three ranged GETs, each a network round trip (milliseconds), and a
 worker that issues them one after another spends most of its time waiting. The rows of every future batch
 are already known (the stream's positions are a pure function of the step), so a small thread pool in the
-worker fetches them ahead: the chunks' bytes and their crc32c check (``ShardReader.fetch``, which releases the
-GIL). Decoding waits for the batch, because only the sample's window decides what is decoded
-(``datakit.load.windowed``).
+worker fetches them ahead: the chunks' bytes and their crc32c check (``ShardReader.fetch``), then the part of
+decoding that no window changes (``FetchedSample.predecode``: the entropy stages, the image and the mask).
+These release the GIL, so the threads overlap them with the worker's batch; what depends on the sample's
+window (the points it keeps, the image's resampling) is done by the batch (``datakit.load.windowed``).
 
 It changes nothing in what is read: ``get(row)`` returns exactly what ``read(row)`` returns (or raises what
 it raised), so batches, skips and resume are identical with and without read-ahead. Rows fetched ahead but

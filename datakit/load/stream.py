@@ -80,6 +80,7 @@ from datakit.load.sequence import DRAW_BLOCK, SEQUENCE_VERSION, Sequence
 from datakit.store.cache import NodeCache, parse_byte_size
 
 T = TypeVar("T")
+CACHED_READ_AHEAD_THREADS = 4  # read-ahead threads per worker through a node cache (read_ahead_threads)
 
 
 class PointMapStream(IterableDataset):
@@ -344,13 +345,23 @@ class PointMapStream(IterableDataset):
     def _fetch_stored(self, row: int) -> FetchedSample:
         return self._reader().fetch(*self.rows.location(row))
 
+    def read_ahead_threads(self) -> int:
+        """Threads per worker that read ahead: enough ranged GETs in flight to hide an object store's latency
+        (2 x batch, at most 16); through a node cache, which fetches whole shard files once, 4 (more only
+        contend for the GIL with the worker's batch: measured by pipelines.bench_object_store --cache)."""
+        return CACHED_READ_AHEAD_THREADS if self._node is not None else min(16, 2 * self.batch_size)
+
+    def _fetch_ahead(self, row: int) -> FetchedSample:
+        """Read-ahead's read: the fetch, then what no window changes decoded in the same thread."""
+        return self._fetch_stored(row).predecode()
+
     def _schedule_ahead(self, step: int, stride: int, end: int | None) -> None:
         """Start reading the rows of this worker's batches ``step`` .. ``step + prefetch * stride``."""
         if not self.prefetch:
             return
         if self._ahead is None or self._ahead._pid not in (-1, os.getpid()):
             window = max(256, 4 * (self.prefetch + 1) * self.batch_size)
-            self._ahead = ReadAhead(self._fetch_stored, threads=min(16, 2 * self.batch_size), window=window)
+            self._ahead = ReadAhead(self._fetch_ahead, threads=self.read_ahead_threads(), window=window)
         seq = self.sequence()
         for k in range(self.prefetch + 1):
             t = step + k * stride
