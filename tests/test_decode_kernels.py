@@ -31,6 +31,17 @@ def test_unzigzag_running_sum_equals_numpy(dtype, shape) -> None:
 
 
 @pytest.mark.parametrize("dtype", [np.uint16, np.uint32])
+@pytest.mark.parametrize("rows", [[0, 2, 3, 5, 6, 9, 10], [36], [1, 4, 7, 8, 11]])
+def test_unzigzag_running_sum_on_some_rows_up_to_a_column(dtype, rows) -> None:
+    """The window decoder's use: only the kept rows, only up to the window's last column; the rest untouched."""
+    a = _rand((37, 53), dtype)
+    got = kernels.unzigzag_rows_cumsum(a.copy(), np.array(rows), 30)
+    want = a.copy()
+    want[rows, :30] = np.cumsum(_unzigzag(a[rows, :30]), axis=1, dtype=dtype)
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("dtype", [np.uint16, np.uint32])
 def test_unzigzag_add_equals_numpy(dtype) -> None:
     r, p = _rand((61, 47), dtype, 1), _rand((61, 47), dtype, 2)
     edge = np.array([0, 1, 2, np.iinfo(dtype).max, np.iinfo(dtype).max - 1], dtype)

@@ -3,8 +3,7 @@
 Owns ``shards`` (the writer and THE reader of shards), ``shard_direct`` (the reader's direct array path),
 ``shard_codecs`` (the point-map and image chunk codecs), ``array_passes`` (their exact fast array passes),
 ``kernels`` (the passes' compiled loops), ``fetched`` (one sample's checked chunks, decoded whole or by
-window), ``window_decode`` (decode only what a resampled window keeps), ``window_kernels`` (its compiled
-running sums), ``manifest`` (manifest, failure and exclusion tables,
+window), ``window_decode`` (decode only what a resampled window keeps), ``manifest`` (manifest, failure and exclusion tables,
 provenance, schema and metadata) and ``checksum`` (the page checksums and digest every parquet table
 carries, checked on every read).
 May import: ``datakit.schema`` and ``datakit.store``. Used by ``datakit.convert``, ``datakit.load`` and the

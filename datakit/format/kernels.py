@@ -4,8 +4,10 @@ one latency-bound chain per row (``datakit.format.array_passes`` wraps them; doc
 Every kernel works on unsigned words with wrapping arithmetic, so it is exact by construction: values are
 widened to int64 inside the loop and truncated back to the array's width when stored, which is arithmetic
 modulo 2^bits, the same as numpy's ``cumsum(..., dtype=a.dtype)`` and ``+`` on unsigned arrays. Running sums
-keep their accumulator in a register and walk four rows side by side (four independent chains instead of one
-load-add-store chain through memory): 5x numpy's cumsum on a 512 x 512 plane, 3x on an interleaved image.
+keep their accumulator in a register and walk rows side by side (four for a plane, two for an interleaved
+image: independent chains instead of one load-add-store chain through memory): 5x numpy's cumsum on a
+512 x 512 plane, 3x on an interleaved image. The image's runs only over a window's rows and up to its last
+column when asked (``datakit.format.window_decode``), and so does z's.
 
 ``cache=True`` stores the machine code under ``__pycache__`` beside this file, so a process (a DataLoader
 worker, a test run) loads it instead of compiling it; where that folder is read-only numba compiles in
@@ -48,48 +50,87 @@ def _rows_cumsum(a: np.ndarray) -> None:
 
 
 @nb.njit(**_JIT)
-def _rows_cumsum_rgb(a: np.ndarray) -> None:
-    """In place, along axis 1 of an (H, W, 3) unsigned array, per channel (three register chains a row)."""
-    h, w, _ = a.shape
-    for r in range(h):
-        row = a[r]
-        s0, s1, s2 = np.int64(row[0, 0]), np.int64(row[0, 1]), np.int64(row[0, 2])
-        for j in range(1, w):
-            s0 += row[j, 0]
-            row[j, 0] = s0
-            s1 += row[j, 1]
-            row[j, 1] = s1
-            s2 += row[j, 2]
-            row[j, 2] = s2
+def _row_window_sums_rgb(row, o, left, end) -> None:
+    s0, s1, s2 = np.int64(0), np.int64(0), np.int64(0)
+    for j in range(left):
+        s0 += row[j, 0]
+        s1 += row[j, 1]
+        s2 += row[j, 2]
+    for j in range(left, end):
+        s0 += row[j, 0]
+        o[j - left, 0] = s0
+        s1 += row[j, 1]
+        o[j - left, 1] = s1
+        s2 += row[j, 2]
+        o[j - left, 2] = s2
 
 
 @nb.njit(**_JIT)
-def _unzigzag_rows_cumsum(a: np.ndarray) -> None:
-    """In place on an (H, W) unsigned plane of zig-zag left-delta residuals: the bits they code."""
-    h, w = a.shape
-    r = 0
-    while r + 4 <= h:
-        r0, r1, r2, r3 = a[r], a[r + 1], a[r + 2], a[r + 3]
+def _window_rows_cumsum_rgb(delta, top, left, height, width, out) -> None:
+    """``out`` (height, width, 3) = the running sums along rows of ``delta`` (H, W, 3) uint8 (the image's left
+    deltas), on rows [top, top + height) and columns [left, left + width); sums start at column 0. Two rows
+    side by side (six chains)."""
+    end = left + width
+    i = 0
+    while i + 2 <= height:
+        a, b = delta[top + i], delta[top + i + 1]
+        oa, ob = out[i], out[i + 1]
+        a0, a1, a2 = np.int64(0), np.int64(0), np.int64(0)
+        b0, b1, b2 = np.int64(0), np.int64(0), np.int64(0)
+        for j in range(left):
+            a0 += a[j, 0]
+            a1 += a[j, 1]
+            a2 += a[j, 2]
+            b0 += b[j, 0]
+            b1 += b[j, 1]
+            b2 += b[j, 2]
+        for j in range(left, end):
+            k = j - left
+            a0 += a[j, 0]
+            oa[k, 0] = a0
+            a1 += a[j, 1]
+            oa[k, 1] = a1
+            a2 += a[j, 2]
+            oa[k, 2] = a2
+            b0 += b[j, 0]
+            ob[k, 0] = b0
+            b1 += b[j, 1]
+            ob[k, 1] = b1
+            b2 += b[j, 2]
+            ob[k, 2] = b2
+        i += 2
+    if i < height:
+        _row_window_sums_rgb(delta[top + i], out[i], left, end)
+
+
+@nb.njit(**_JIT)
+def _unzigzag_cumsum_rows(plane: np.ndarray, rows: np.ndarray, ncols: int) -> None:
+    """Undo zig-zag and left delta in place on ``plane[rows, :ncols]`` (rows distinct), four rows side
+    by side (four register chains instead of one latency-bound chain)."""
+    n = rows.size
+    g = 0
+    while g + 4 <= n:
+        a0, a1, a2, a3 = plane[rows[g]], plane[rows[g + 1]], plane[rows[g + 2]], plane[rows[g + 3]]
         s0 = s1 = s2 = s3 = np.int64(0)
-        for j in range(w):
-            v0, v1, v2, v3 = np.int64(r0[j]), np.int64(r1[j]), np.int64(r2[j]), np.int64(r3[j])
+        for j in range(ncols):
+            v0, v1, v2, v3 = np.int64(a0[j]), np.int64(a1[j]), np.int64(a2[j]), np.int64(a3[j])
             s0 += (v0 >> 1) ^ -(v0 & 1)
-            r0[j] = s0
+            a0[j] = s0
             s1 += (v1 >> 1) ^ -(v1 & 1)
-            r1[j] = s1
+            a1[j] = s1
             s2 += (v2 >> 1) ^ -(v2 & 1)
-            r2[j] = s2
+            a2[j] = s2
             s3 += (v3 >> 1) ^ -(v3 & 1)
-            r3[j] = s3
-        r += 4
-    while r < h:
-        row = a[r]
+            a3[j] = s3
+        g += 4
+    while g < n:
+        a = plane[rows[g]]
         s = np.int64(0)
-        for j in range(w):
-            v = np.int64(row[j])
+        for j in range(ncols):
+            v = np.int64(a[j])
             s += (v >> 1) ^ -(v & 1)
-            row[j] = s
-        r += 1
+            a[j] = s
+        g += 1
 
 
 @nb.njit(**_JIT)
@@ -114,12 +155,20 @@ def _max_magnitude_bits(bits: np.ndarray) -> int:
 
 def rows_cumsum(a: np.ndarray) -> np.ndarray:
     """Wrapping running sums along axis 1 of a C-contiguous unsigned (H, W) or (H, W, 3) array, in place."""
-    (_rows_cumsum if a.ndim == 2 else _rows_cumsum_rgb)(a)
+    if a.ndim == 2:
+        _rows_cumsum(a)
+    else:  # the window kernel over the whole image, in place (each sum is stored after its byte is read)
+        _window_rows_cumsum_rgb(a, 0, 0, a.shape[0], a.shape[1], a)
     return a
 
 
-def unzigzag_rows_cumsum(a: np.ndarray) -> np.ndarray:
-    _unzigzag_rows_cumsum(a)
+def unzigzag_rows_cumsum(
+    a: np.ndarray, rows: np.ndarray | None = None, ncols: int | None = None
+) -> np.ndarray:
+    """In place on an (H, W) unsigned plane of zig-zag left-delta residuals: the bits they code, on ``rows``
+    (distinct; default every row) up to column ``ncols`` (default W)."""
+    h, w = a.shape
+    _unzigzag_cumsum_rows(a, np.arange(h) if rows is None else rows, w if ncols is None else int(ncols))
     return a
 
 

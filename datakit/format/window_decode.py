@@ -6,7 +6,7 @@ for the image. The whole-sample decoder (``decode_points``) undoes zig-zag, left
 every pixel, and the loader then crops, resamples and splits. Here the entropy-decoded residual planes are
 resampled first (nearest neighbour moves values, so it commutes with every per-pixel step) and the
 per-pixel steps run on the S x S kept pixels only; z's running sums, which need the columns left of a kept
-one, run only on the kept rows up to the window's last column (``datakit.format.window_kernels``).
+one, run only on the kept rows up to the window's last column (``datakit.format.kernels``).
 
 ``decode_points_window(buf, ..., top, left, side, size, flip, out)`` is bit for bit ``decode_points``, the
 window, ``cv2.resize(..., INTER_NEAREST_EXACT)``, a mirror with X negated if ``flip``, and the channels moved
@@ -120,7 +120,7 @@ def decode_points_window(
     the side x side window at (top, left), resampled to size x size by nearest neighbour and mirrored with X
     negated if ``flip``, into ``out`` (3, S, S) of the stored ``dtype``, channels first. Raises
     ``ChunkDecodeError`` for a chunk that is not ours or a non-finite point among the S x S."""
-    from datakit.format.window_kernels import _unzigzag_cumsum_rows
+    from datakit.format.kernels import unzigzag_rows_cumsum
 
     dtype = np.dtype(dtype)
     res = buf if isinstance(buf, PointResiduals) else point_residuals(buf, shape, dtype)
@@ -138,7 +138,7 @@ def decode_points_window(
     rows, cols = top + idx, left + idx
     planes = res.planes
     if not res.z_decoded:  # our own planes: z's bits on the kept rows only, in place
-        _unzigzag_cumsum_rows(planes[2], np.unique(rows), left + side)
+        unzigzag_rows_cumsum(planes[2], np.unique(rows), left + side)
     bits = out.view(ut)
     for p in range(3):
         resample_plane(planes[p, top : top + side, left : left + side], size, flip, bits[p])
@@ -172,7 +172,7 @@ def decode_image_window(
 ) -> np.ndarray:
     """The (height, width, C) window at (top, left) of a ``datakit.image`` chunk, C-contiguous: the same
     values as ``decode_image(buf, shape)[top:top + height, left:left + width]``."""
-    from datakit.format.window_kernels import _window_rows_cumsum_rgb
+    from datakit.format.kernels import _window_rows_cumsum_rgb
 
     buf = memoryview(buf)
     header = _IM_HEADER.unpack_from(buf, 0) if len(buf) >= _IM_HEADER.size else None
