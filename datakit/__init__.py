@@ -22,7 +22,7 @@ if TYPE_CHECKING:
     from datakit.cli import run_cli, show_defaults
     from datakit.exports import lazy_exports
     from datakit.fields import FieldError, Rule, build_dataclass, check_dataclass, checked, coerce_value
-    from datakit.format.manifest import manifest_metadata, read_manifest
+    from datakit.format.manifest import manifest_metadata, read_manifest, read_table_at
     from datakit.format.shards import ShardCache, ShardReader, decode_mask, encode_mask, sample_from_row
     from datakit.load.augment import DEFAULT_TRAIN_PRESET, PHOTO_COLUMNS, PRESETS, AugmentConfig
     from datakit.load.augment import augment as augment_sample
@@ -60,6 +60,7 @@ _EXPORTS: dict[str, tuple[str, str]] = {
     "load_spec": ("datakit.load.mixture", "load_spec"),
     "read_parquet_schema": ("datakit.load.mixture", "read_parquet_schema"),
     "read_manifest": ("datakit.format.manifest", "read_manifest"),
+    "read_table_at": ("datakit.format.manifest", "read_table_at"),  # some columns of a parquet, checked
     "manifest_metadata": ("datakit.format.manifest", "manifest_metadata"),
     # samples and the one shard reader
     "Sample": ("datakit.schema", "Sample"),
@@ -146,6 +147,7 @@ __all__ = [  # the names of _EXPORTS (a test keeps them equal) and the version
     "read_manifest",
     "read_parquet_schema",
     "read_sample",
+    "read_table_at",
     "run_cli",
     "sample_from_row",
     "save_png",

@@ -220,3 +220,20 @@ def test_a_damaged_mixture_on_s3_is_refused_by_the_loader(converted, s3_env) -> 
         load_rows(f"{url}/bad.parquet")
     with pytest.raises(ValueError, match=r"bad\.parquet: checksum mismatch"):
         mf.read_manifest(f"{url}/bad.parquet")
+
+
+def test_the_evaluator_reads_a_benchmarks_columns_checked(converted, tmp_path: Path) -> None:
+    """``pointdit eval`` decides BF1 and the components from manifest columns: a manifest whose ``meta_json``
+    was rewritten under the old checksum record is refused, not scored differently."""
+    from pointdit.evaluate.setup import data_bf1
+
+    out = tmp_path / "ds"
+    shutil.copytree(converted["manifest"].parent, out)
+    path = out / mf.MANIFEST_FILE
+    assert data_bf1(path) is False
+    table = pq.read_table(path)  # unchecked, as a tamperer would
+    metas = ['{"bf1": true}'] * table.num_rows
+    forged = table.set_column(table.schema.get_field_index("meta_json"), "meta_json", pa.array(metas))
+    pq.write_table(forged.replace_schema_metadata(table.schema.metadata), path)
+    with pytest.raises(ValueError, match="checksum"):
+        data_bf1(path)

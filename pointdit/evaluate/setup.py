@@ -155,13 +155,12 @@ def resolve_benchmarks(mixture: str, root: str | None) -> list[Benchmark]:
 
 
 def _columns(manifest: Path, names: list[str]) -> dict[str, list]:
-    """Some columns of a manifest or mixture as Python lists (a column the file lacks is absent)."""
-    import pyarrow.parquet as pq
-
-    from datakit import read_parquet_schema
+    """Some columns of a manifest or mixture as Python lists (a column the file lacks is absent), read
+    against the file's checksums as every other reader of it does."""
+    from datakit import read_parquet_schema, read_table_at
 
     present = [n for n in names if n in read_parquet_schema(manifest).names]
-    table = pq.read_table(manifest, columns=present)
+    table = read_table_at(manifest, columns=present)
     return {n: table.column(n).to_pylist() for n in present}
 
 
