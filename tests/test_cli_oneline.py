@@ -122,8 +122,7 @@ def test_convert_to_a_cluster_with_nothing_listening(world, tmp_path) -> None:
         str(world["raw"]),
         "--out",
         str(out),
-        "--quiet",
-    ]  # no progress bar
+    ]  # with the progress bar on: it opens only once Ray is up, so the refusal stays one line
     proc = _run(*argv, "--address", address)
     _one_line(proc, f"--address {address}", "cannot connect", "--connect-timeout")
     assert time.monotonic() - t0 < 30

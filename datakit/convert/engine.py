@@ -236,7 +236,10 @@ def _load_part(out: Path | str, name: str) -> dict | None:
         return None
 
 
-def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfig, on_done) -> None:
+def _run_ray(
+    source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfig, on_done, on_started=lambda: None
+) -> None:
+    """Convert the shards of ``todo`` as Ray tasks; ``on_started()`` once Ray is up, ``on_done(part)`` per shard."""
     import ray
 
     from datakit.convert.ray_local import init_cluster, init_local, shutdown_local
@@ -247,6 +250,7 @@ def _run_ray(source: Source, todo: list[ShardPlan], out: Path, cfg: ConvertConfi
             init_cluster(cfg.address, timeout=cfg.connect_timeout)
         else:  # a private session: loopback only, reaped with this driver (datakit.convert.ray_local)
             init_local(num_cpus=cfg.workers or os.cpu_count())
+    on_started()
     remote = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(convert_shard)
     source_ref = ray.put(source)
     # At most `workers` shards in flight (all cores of the cluster when None): --workers also caps a
@@ -405,25 +409,32 @@ def _convert_locked(cfg: ConvertConfig, source: Source, out: Path, t0: float) ->
     reused = len(parts)
     todo = [p for p in plans if p.name not in parts]
 
-    bar = _progress(len(refs), cfg.progress, source.name)
-    bar.update(sum(len(p["rows"]) + len(p["failures"]) for p in parts.values()))
     failed_so_far = sum(len(p["failures"]) for p in parts.values())
+    bars: list = []  # opened once the work can start: a cluster that cannot be reached prints only its one line
+
+    def open_bar() -> None:
+        if not bars:
+            bars.append(_progress(len(refs), cfg.progress, source.name))
+            bars[0].update(sum(len(p["rows"]) + len(p["failures"]) for p in parts.values()))
 
     def on_done(part: dict) -> None:
         nonlocal failed_so_far
+        open_bar()
         parts[part["shard"]] = part
         failed_so_far += len(part["failures"])
-        bar.update(len(part["rows"]) + len(part["failures"]))
-        bar.set_postfix(shards=f"{len(parts)}/{len(plans)}", failed=failed_so_far)
+        bars[0].update(len(part["rows"]) + len(part["failures"]))
+        bars[0].set_postfix(shards=f"{len(parts)}/{len(plans)}", failed=failed_so_far)
 
     try:
         if cfg.use_ray and todo:
-            _run_ray(source, todo, out, cfg, on_done)
+            _run_ray(source, todo, out, cfg, on_done, on_started=open_bar)
         else:
+            open_bar()
             for plan in todo:
                 on_done(convert_shard(source, plan, out))
     finally:
-        bar.close()
+        for bar in bars:
+            bar.close()
 
     rows = [r for p in plans for r in parts[p.name]["rows"]]
     failures = [f for p in plans for f in parts[p.name]["failures"]]
