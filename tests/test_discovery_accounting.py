@@ -16,11 +16,18 @@ from datakit.convert.engine import ConvertConfig, convert
 from datakit.format.manifest import read_excluded, read_failures, read_manifest
 from datakit.sources import get_source
 from tests.fixtures.booster import write_booster
+from tests.fixtures.diode import write_diode
 from tests.fixtures.dynamic_replica import write_dynamic_replica
 from tests.fixtures.eden import write_eden
+from tests.fixtures.eth3d import write_eth3d
 from tests.fixtures.hammer import write_hammer
+from tests.fixtures.ibims1 import write_ibims1
 from tests.fixtures.irs import write_irs
+from tests.fixtures.kitti import options as kitti_options
+from tests.fixtures.kitti import write_kitti
 from tests.fixtures.mvs_synth import write_mvs_synth
+from tests.fixtures.nyuv2 import options as nyuv2_options
+from tests.fixtures.nyuv2 import write_nyuv2_png
 from tests.fixtures.omniworld_game import write_omniworld_game
 from tests.fixtures.scenenet import write_dataset as write_scenenet
 from tests.fixtures.synscapes import write_synscapes
@@ -43,12 +50,24 @@ WRITERS: dict[str, Callable[[Path], object]] = {
     "dynamic_replica": write_dynamic_replica,
     "mvs_synth": write_mvs_synth,
     "scenenet": write_scenenet,
+    # the evaluation benchmarks (their split lists name samples the fixtures leave out: planted failures)
+    "kitti": write_kitti,
+    "nyuv2": write_nyuv2_png,
+    "ibims1": write_ibims1,
+    "diode": write_diode,
+    "eth3d": write_eth3d,
+}
+# the options a fixture's dataset needs (its split file), from what its writer returns
+OPTIONS: dict[str, Callable[[object], object]] = {
+    "kitti": lambda info: kitti_options(info["split"]),
+    "nyuv2": lambda info: nyuv2_options(info["split"]),
 }
 CASES = [(name, role) for name in WRITERS for role in ("rgb", "depth")]
 
 
-def _convert(name: str, root: Path, out: Path) -> tuple[int, dict[str, str], int]:
-    report = convert(ConvertConfig(source=name, src=root, out=out, use_ray=False, progress=False))
+def _convert(name: str, root: Path, out: Path, options: object = None) -> tuple[int, dict[str, str], int]:
+    cfg = ConvertConfig(source=name, src=root, out=out, options=options, use_ray=False, progress=False)
+    report = convert(cfg)
     failures = {f["id"]: f["reason"] for f in read_failures(out)}
     rows, excluded = read_manifest(out).num_rows, len(read_excluded(out))
     assert (report.converted, report.failed, report.excluded) == (rows, len(failures), excluded)
@@ -58,10 +77,13 @@ def _convert(name: str, root: Path, out: Path) -> tuple[int, dict[str, str], int
 @pytest.mark.parametrize(("name", "role"), CASES, ids=[f"{n}-{r}" for n, r in CASES])
 def test_a_directory_instead_of_a_file_is_a_failure(tmp_path, name, role):
     root = tmp_path / "raw"
-    WRITERS[name](root)
-    before = get_source(name)(root).discover()
+    info = WRITERS[name](root)
+    options = OPTIONS[name](info) if name in OPTIONS else None
+    before = get_source(name)(root, options).discover()
     total = len(before.refs) + len(before.excluded)
-    _, planted, _ = _convert(name, root, tmp_path / "before")  # failures the fixture plants on purpose
+    _, planted, _ = _convert(
+        name, root, tmp_path / "before", options
+    )  # failures the fixture plants on purpose
     victim = next(r for r in reversed(before.refs) if f"{name}/{r.id}" not in planted)
     if role == "depth" and not victim.has_file("depth"):
         role = "disparity"
@@ -71,7 +93,7 @@ def test_a_directory_instead_of_a_file_is_a_failure(tmp_path, name, role):
     path.mkdir()  # a directory where the file should be
     (path / "stray.bin").write_bytes(b"x")
 
-    rows, failures, excluded = _convert(name, root, tmp_path / "out")
+    rows, failures, excluded = _convert(name, root, tmp_path / "out", options)
     assert rows + len(failures) + excluded == total
     key = f"{name}/{victim.id}"
     assert failures.keys() == planted.keys() | {key}, failures

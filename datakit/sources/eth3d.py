@@ -34,6 +34,7 @@ from typing import Literal
 import numpy as np
 
 from datakit.geometry import camera_rays, corner_k, intrinsics_matrix, pixel_grid, points_from_rays
+from datakit.raw.codec_base import read_bytes
 from datakit.raw.codecs import read_image_rgb
 from datakit.schema import Sample
 from datakit.sources import register
@@ -187,6 +188,8 @@ def read_depth_raw(path: Path, height: int, width: int) -> np.ndarray:
         data = Path(path).read_bytes()
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: depth file not found") from None
+    except OSError:  # a directory where the file should be, a device, no permission: named with its cause
+        data = read_bytes(path)
     want = height * width * 4
     if len(data) != want:
         raise ValueError(
