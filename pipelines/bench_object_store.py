@@ -34,18 +34,8 @@ def s3_server_env() -> Iterator[Any]:
     """A local S3 server (bucket ``bench``) whose AWS_* environment holds inside the block, restored after."""
     from tests.s3server import S3Server
 
-    keys = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION")
-    saved = {k: os.environ.get(k) for k in keys}
-    with S3Server(bucket="bench") as server:
-        os.environ.update(server.env())
-        try:
-            yield server
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+    with S3Server(bucket="bench") as server, server.environment():
+        yield server
 
 
 def _obstore_reader(endpoint: str, bucket: str):

@@ -7,7 +7,8 @@ after the few set-up requests that create the test user), so a bad key is refuse
 
 ``S3Server.start()`` picks a free port, waits until the server answers, creates an IAM user with an
 access key allowed ``s3:*`` and one bucket; ``env()`` is the standard environment (``AWS_ENDPOINT_URL``,
-``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_DEFAULT_REGION``) that is all datakit needs.
+``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_DEFAULT_REGION``) that is all datakit needs; ``environment()`` applies it to
+this process for a block.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 REGION = "us-east-1"
@@ -52,6 +55,20 @@ class S3Server:
             "AWS_SECRET_ACCESS_KEY": self.secret,
             "AWS_DEFAULT_REGION": REGION,
         }
+
+    @contextmanager
+    def environment(self) -> Iterator[S3Server]:
+        """``env()`` in this process's environment inside the block, the previous values restored after."""
+        saved = {k: os.environ.get(k) for k in self.env()}
+        os.environ.update(self.env())
+        try:
+            yield self
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
     def start(self, timeout: float = 30.0) -> S3Server:
         self.port = self.port or free_port()

@@ -58,18 +58,10 @@ def stall_server(tmp_path_factory):
     server = S3Server(bucket="stall").start()
     raw = tmp_path_factory.mktemp("stall") / "raw"
     write_raw(raw, SynthConfig(n=3, size=24, seed=0), progress=False)
-    saved = {k: os.environ.get(k) for k in server.env()}
-    os.environ.update(server.env())
-    try:
+    with server.environment():
         convert(
             ConvertConfig("procedural", raw, "s3://stall/ds", use_ray=False, progress=False, shard_size=2)
         )
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
     yield server
     server.stop()
 
