@@ -27,7 +27,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.test_ray_cluster import WORKER_NODE, _free_port, _port_open, _wait_nodes, stop_cluster
+from tests.test_ray_cluster import two_node_cluster
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -104,37 +104,12 @@ def test_cluster_to_s3_to_torchrun_kill_resume_eval_predict(tmp_path: Path, s3_s
     # 1. a real two-node Ray cluster on loopback converts to the object store
     ray_tmp = Path(f"/tmp/dkj-{os.getpid()}")
     ray_tmp.mkdir(exist_ok=True)
-    port = _free_port()
-    address = f"127.0.0.1:{port}"
-    common = ["--block", "--num-cpus", "1", "--disable-usage-stats", "--node-ip-address", "127.0.0.1"]
-    head = subprocess.Popen(
-        [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", "--port", str(port), *common,
-         "--temp-dir", str(ray_tmp), "--include-dashboard", "false"],
-        env={**env, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"},
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    roots = [head]
-    try:
-        deadline = time.time() + 90
-        while not _port_open(port):
-            assert head.poll() is None and time.time() < deadline, "the head node did not come up"
-            time.sleep(0.2)
-        roots.append(
-            subprocess.Popen(
-                [sys.executable, "-c", WORKER_NODE, "--address", address, *common],
-                env=env,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )  # fmt: skip
-        )
-        assert len(_wait_nodes(address, 2, env)) == 2, "the second node did not join"
+    with two_node_cluster(env, ray_tmp) as (address, _, _):
         _run(
             [str(BIN / "datakit"), "convert", "procedural", "--src", str(raw), "--out", f"{bucket}/shards/procedural",
              "--address", address, "--shard-size", "4", "--quiet"],
             env, timeout=400,
         )  # fmt: skip
-    finally:
-        stop_cluster(roots)
     _run([str(BIN / "datakit"), "verify", f"{bucket}/shards/procedural"], env)
     local = tmp_path / "local"
     convert(ConvertConfig("procedural", raw, local, shard_size=4, use_ray=False, progress=False))

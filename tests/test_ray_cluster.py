@@ -16,6 +16,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -168,13 +170,14 @@ def _wait_nodes(address: str, n: int, env: dict, timeout: float = 90) -> list[st
         time.sleep(1)
 
 
-@pytest.mark.slow  # ~25 s alone, ~55 s on the shared 2-core box: two `ray start`s, a convert, a stop
-def test_two_node_cluster_equals_local_conversion(tmp_path: Path, ray_tmp: Path) -> None:
-    raw = tmp_path / "raw"
-    write_raw(raw, SynthConfig(n=12, size=(24, 32), seed=11), progress=False)
+@contextmanager
+def two_node_cluster(
+    env: dict, ray_tmp: Path, worker_args: list[str] | None = None, timeout: float = 90
+) -> Iterator[tuple[str, list[subprocess.Popen], list[str]]]:
+    """A real two-node Ray cluster on loopback (a head, then a second node joining it), one CPU each:
+    (its address, the ``ray start`` processes, the node ids). Stopped on leaving the block (``stop_cluster``)."""
     port = _free_port()
     address = f"127.0.0.1:{port}"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_DEDUP_LOGS": "0"}
     common = ["--block", "--num-cpus", "1", "--disable-usage-stats", "--node-ip-address", "127.0.0.1"]
     head = subprocess.Popen(
         [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", "--port", str(port), *common,
@@ -184,18 +187,28 @@ def test_two_node_cluster_equals_local_conversion(tmp_path: Path, ray_tmp: Path)
     )  # fmt: skip
     roots = [head]
     try:
-        deadline = time.time() + 60
+        deadline = time.time() + timeout
         while not _port_open(port):
             assert head.poll() is None and time.time() < deadline, "the head node did not come up"
             time.sleep(0.2)
         worker = subprocess.Popen(
-            [sys.executable, "-c", WORKER_NODE, "--address", address, *common,
-             "--resources", '{"second_node": 1}'],
+            [sys.executable, "-c", WORKER_NODE, "--address", address, *common, *(worker_args or [])],
             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         roots.append(worker)
         nodes = _wait_nodes(address, 2, env)
         assert len(nodes) == 2, f"the second node did not join: {nodes}"
+        yield address, roots, nodes
+    finally:
+        stop_cluster(roots)
+
+
+@pytest.mark.slow  # ~25 s alone, ~55 s on the shared 2-core box: two `ray start`s, a convert, a stop
+def test_two_node_cluster_equals_local_conversion(tmp_path: Path, ray_tmp: Path) -> None:
+    raw = tmp_path / "raw"
+    write_raw(raw, SynthConfig(n=12, size=(24, 32), seed=11), progress=False)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_DEDUP_LOGS": "0"}
+    with two_node_cluster(env, ray_tmp, ["--resources", '{"second_node": 1}']) as (address, roots, nodes):
         cluster_pids = {r.pid for r in roots} | {p for r in roots for p in _ray_pids(r.pid)}
         wide = {p: a for p, a in _listening(cluster_pids).items() if not all(map(_loopback, a))}
         assert not wide, f"cluster processes listening beyond loopback: {wide}"
@@ -211,8 +224,6 @@ def test_two_node_cluster_equals_local_conversion(tmp_path: Path, ray_tmp: Path)
         per_node = ray_info["shards_per_node"]
         assert set(per_node) == set(nodes), f"tasks ran on {per_node}, cluster nodes are {nodes}"
         assert sum(per_node.values()) == 6
-    finally:
-        stop_cluster(roots)
 
     local = tmp_path / "local"
     convert(ConvertConfig("procedural", raw, local, shard_size=2, use_ray=False, progress=False))
