@@ -43,24 +43,9 @@ POINT_DTYPES = (np.dtype("float16"), np.dtype("float32"))  # what the batch cont
 Arrays = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
-def check_stored(arrays: Arrays, height: int, width: int) -> Arrays:
-    """The stored arrays of one row, checked against the manifest's size and the contract's dtypes."""
-    image, points, mask = arrays
-    h, w = int(height), int(width)
-    if image.shape != (h, w, 3) or points.shape != (h, w, 3) or mask.shape != (h, w):
-        raise ValueError(f"stored shapes {image.shape} {points.shape} {mask.shape}, manifest says {h}x{w}")
-    if image.dtype != np.uint8 or mask.dtype != np.uint8 or points.dtype not in POINT_DTYPES:
-        raise ValueError(
-            f"stored dtypes image {image.dtype}, points {points.dtype}, mask {mask.dtype}; the batch "
-            "contract takes uint8 image and mask and float16 or float32 points"
-        )
-    return image, points, mask
-
-
-def check_fetched(fetched: FetchedSample, height: int, width: int) -> FetchedSample:
-    """A fetched row's stored shapes and dtypes (read from the arrays, nothing decoded), checked as
-    ``check_stored`` checks decoded arrays."""
-    (ish, psh, msh), (idt, pdt, mdt) = fetched.shapes, fetched.dtypes
+def _check_layout(shapes: tuple, dtypes: tuple, height: int, width: int) -> None:
+    """(image, points, mask) shapes and dtypes against the manifest's size and the contract's dtypes."""
+    (ish, psh, msh), (idt, pdt, mdt) = shapes, dtypes
     h, w = int(height), int(width)
     if ish != (h, w, 3) or psh != (h, w, 3) or msh != (h, w):
         raise ValueError(f"stored shapes {ish} {psh} {msh}, manifest says {h}x{w}")
@@ -69,6 +54,18 @@ def check_fetched(fetched: FetchedSample, height: int, width: int) -> FetchedSam
             f"stored dtypes image {idt}, points {pdt}, mask {mdt}; the batch "
             "contract takes uint8 image and mask and float16 or float32 points"
         )
+
+
+def check_stored(arrays: Arrays, height: int, width: int) -> Arrays:
+    """The stored arrays of one row, checked against the manifest's size and the contract's dtypes."""
+    _check_layout(tuple(a.shape for a in arrays), tuple(a.dtype for a in arrays), height, width)
+    return arrays
+
+
+def check_fetched(fetched: FetchedSample, height: int, width: int) -> FetchedSample:
+    """A fetched row's stored shapes and dtypes (read from the arrays, nothing decoded), checked as
+    ``check_stored`` checks decoded arrays."""
+    _check_layout(fetched.shapes, fetched.dtypes, height, width)
     return fetched
 
 
