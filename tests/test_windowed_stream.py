@@ -96,3 +96,18 @@ def test_read_ahead_predecodes_and_serves_a_row_twice_unchanged(mixed: Path, pre
     for a, b in zip(plain, ahead, strict=True):
         for key in ("image", "points", "valid", "sky"):
             assert torch.equal(a[key], b[key]), key
+
+
+def test_a_row_whose_manifest_size_disagrees_with_its_shard_is_skipped(tmp_path: Path, caplog) -> None:
+    """The size check runs on the fetched arrays' shapes before anything is decoded: a manifest that says
+    another size than the shard holds skips the row, naming both, instead of cropping the wrong window."""
+    from datakit.format.manifest import read_manifest, write_manifest
+
+    ds = write_dataset(tmp_path / "s", "s", 3)
+    rows = read_manifest(ds).to_pylist()
+    rows[1]["height"] = 20
+    write_manifest(ds, rows, "s", "fixture-1")
+    stream = PointMapStream(ds, 16, batch_size=3, train=False)
+    (batch,) = list(stream)
+    assert len(batch["id"]) == 2 and stream.skipped == 1
+    assert any("manifest says 20x40" in r.getMessage() for r in caplog.records)
