@@ -51,7 +51,7 @@ ranged read and a checksum per array: ``fetch``). Then only what the sample's wi
 whole sample would give. A checksum mismatch, an undecodable chunk or a non-finite point among those kept
 raises there, so such a sample is skipped like any other unreadable one (``datakit verify`` decodes every
 sample whole). With ``prefetch`` > 0 a worker fetches its next batches' rows ahead in a small thread pool
-(``datakit.load.prefetch``), which changes nothing in what is read.
+and decodes there what no window changes (``datakit.load.prefetch``), which changes nothing in what is read.
 With ``cache_dir`` shards on an object store are kept in a node-local cache shared by every worker and rank
 (``datakit.store.cache``, at most ``cache_limit`` bytes, least recently used evicted; a damaged entry is
 refetched: ``datakit.load.cached_shards``), which changes nothing in what is read either.
